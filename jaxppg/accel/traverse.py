@@ -1,0 +1,240 @@
+"""Closest-hit and any-hit queries in JAX over an :class:`Accel`.
+
+Two strategies, chosen when the accelerator is built (``Accel.method``, static):
+
+* ``"brute"``: a ``fori_loop`` over all triangles with the triangle as a loop-carried
+  constant (a scalar per iteration, broadcast over the rays) and ``Accel.unroll`` triangles per
+  iteration, so each iteration is one fused element-wise pass over the ray batch. Faster
+  than the tree below several hundred triangles (``build.BRUTE_MAX_TRIS``, measured in
+  ``benchmarks/traversal.py``).
+* ``"bvh"``: packet traversal of the threaded BVH of :mod:`jaxppg.accel.build`. Rays are
+  grouped in packets of ``Accel.packet`` consecutive rays; a packet shares one node pointer
+  (with ``layouts = 8``: in the layout ordered for its first ray's direction octant) and
+  visits node ``i``'s children iff *any* of its rays hits the box (slab test, culled by each
+  ray's current ``t``), else jumps to the miss link ``skip[i]``. Node and leaf data are
+  gathered once per packet (XLA CPU gathers cost a few ns per index and do not fuse), the
+  tests run on ``[S, P]`` blocks. A fixed set of ``S`` packet slots steps in lock-step in
+  one ``while_loop`` and finished slots are refilled from the queue of packets
+  (:func:`_persistent`), so slow packets never hold the whole batch back.
+
+Both carry only ``(t, prim)``, packed as one complex64 (:func:`_record`); barycentrics are
+recomputed once for the winning triangle.
+Any-hit sets a ray's ``t`` to -1 at its first hit, which fails every further box and
+triangle test for it; a packet whose rays all hit is done. Hits require ``0 < t < tmax``;
+a ray with ``d = 0`` hits nothing.
+"""
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import triangle
+
+BOX_SLACK = 1.0 + 4.0 * 2.0 ** -23   # widens slab exits against rounding (Ize 2013)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Accel:
+    """Device-side scene geometry; a pytree (arrays are leaves, the rest is static).
+
+    tris:  float32 [T, 16] per-triangle affine rows (:func:`triangle.affine_rows`), in the
+           order returned by ``build_bvh``.
+    nodes: float32 [K M, 8] box ``lo`` (3), ``hi`` (3), 2 zeros, for ``K = layouts``
+           depth-first layouts of ``M`` nodes (layout k = octant of the ray direction);
+           empty for brute force.
+    links: int32 [K M, 4]   miss link, first triangle, triangle count (0: interior), 0.
+    scene_scale: float32 [] max |coordinate| over all vertices (edge tolerance).
+    method: "brute" or "bvh"; unroll: brute-force triangles per loop iteration;
+    leaf_size: most triangles per leaf; layouts: 8 (ordered) or 1; packet: rays per packet; slot_div: packets / slots
+    (at least 64 slots); refill: steps between slot refills. All static.
+    """
+    tris: jnp.ndarray
+    nodes: jnp.ndarray
+    links: jnp.ndarray
+    scene_scale: jnp.ndarray
+    method: str = dataclasses.field(metadata=dict(static=True))
+    unroll: int = dataclasses.field(metadata=dict(static=True))
+    leaf_size: int = dataclasses.field(metadata=dict(static=True))
+    layouts: int = dataclasses.field(metadata=dict(static=True))
+    packet: int = dataclasses.field(metadata=dict(static=True))
+    slot_div: int = dataclasses.field(metadata=dict(static=True))
+    refill: int = dataclasses.field(metadata=dict(static=True))
+
+
+class Hit(NamedTuple):
+    """Closest hit per ray: ``t`` (inf on a miss), ``prim`` (-1 on a miss), barycentrics."""
+    t: jnp.ndarray
+    prim: jnp.ndarray
+    b1: jnp.ndarray
+    b2: jnp.ndarray
+
+
+def _record(t, prim):
+    """Pack ``(t, prim)`` as one complex64 ``t + i prim`` (prim exact below 2^24).
+
+    One array means one output per fused loop step: with two carried arrays XLA CPU fuses
+    the whole triangle test into both consumers and computes it twice (measured ~1.8x).
+    """
+    return lax.complex(t, prim.astype(jnp.float32))
+
+
+def _unpack(rec):
+    return jnp.real(rec), jnp.imag(rec).astype(jnp.int32)
+
+
+def _brute(accel, o, d, rs, t, any_hit):
+    """Loop over all triangles; returns the updated ``(t, prim)`` (any-hit: ``(t, None)``,
+    ``t = -1`` where hit: a lone float carry fuses best)."""
+    num = accel.tris.shape[0]
+
+    def test(i, rec):
+        m = [accel.tris[i, k] for k in range(14)]
+        if any_hit:
+            return jnp.where(triangle.intersect(m, o, d, rs, rec)[0], -1.0, rec)
+        hit, th, _, _ = triangle.intersect(m, o, d, rs, jnp.real(rec))
+        return jnp.where(hit, _record(th, jnp.full(th.shape, i)), rec)
+
+    unroll = accel.unroll
+
+    def body(j, rec):
+        for u in range(unroll):
+            rec = test(j * unroll + u, rec)
+        return rec
+
+    full = num // unroll
+    rec = t if any_hit else _record(t, jnp.full(t.shape, -1, jnp.int32))
+    rec = lax.fori_loop(0, full, body, rec)
+    for i in range(full * unroll, num):
+        rec = test(i, rec)
+    return (rec, None) if any_hit else _unpack(rec)
+
+
+def _inverse(d):
+    """``1 / d`` with zero components replaced by ``±1e-30`` (finite slab distances)."""
+    tiny = jnp.where(d < 0, -1e-30, 1e-30)
+    return 1.0 / jnp.where(jnp.abs(d) < 1e-30, tiny, d)
+
+
+def _step(accel, node, rays, rec, any_hit):
+    """One traversal step of packets at ``node [S]``: box test, leaf triangles, next node.
+
+    ``rec [S, P]`` holds each ray's :func:`_record` of ``(t, prim)``."""
+    o, d, inv, rs = rays
+    m = accel.nodes.shape[0] // accel.layouts
+    active = node < m
+    k = jnp.minimum(node, m - 1)
+    if accel.layouts == 8:          # the layout ordered for the packet's first ray
+        k = k + m * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
+                     + 4 * (d[2, :, 0] < 0))
+    box = accel.nodes[k][:, None, :]
+    lnk = accel.links[k]
+    t1 = [(box[..., a] - o[a]) * inv[a] for a in range(3)]
+    t2 = [(box[..., 3 + a] - o[a]) * inv[a] for a in range(3)]
+    near = jnp.maximum(jnp.maximum(jnp.minimum(t1[0], t2[0]), jnp.minimum(t1[1], t2[1])),
+                       jnp.maximum(jnp.minimum(t1[2], t2[2]), 0.0))
+    far = jnp.minimum(jnp.minimum(jnp.maximum(t1[0], t2[0]), jnp.maximum(t1[1], t2[1])),
+                      jnp.minimum(jnp.maximum(t1[2], t2[2]), jnp.real(rec))) * BOX_SLACK
+    ray_in = near <= far
+    first, count = lnk[:, 1], lnk[:, 2]
+    for j in range(accel.leaf_size):
+        tid = jnp.minimum(first + j, accel.tris.shape[0] - 1)
+        row = accel.tris[tid][:, None, :]
+        m_rows = [row[..., c] for c in range(14)]
+        hit, th, _, _ = triangle.intersect(m_rows, o, d, rs, jnp.real(rec))
+        hit = hit & ray_in & (active & (j < count))[:, None]
+        th = jnp.full(th.shape, -1.0) if any_hit else th
+        rec = jnp.where(hit, _record(th, jnp.broadcast_to(tid[:, None], th.shape)), rec)
+    enter = jnp.any(ray_in, axis=1) & (count == 0)
+    node = jnp.where(active, jnp.where(enter, node + 1, lnk[:, 0]), node)
+    if any_hit:
+        node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), m, node)
+    return node, rec
+
+
+def _persistent(accel, rays, t0, any_hit):
+    """Traverse ``Q`` packets (``rays``: o, d, 1/d ``[3, Q, P]`` and ray scale ``[Q, P]``;
+    ``t0 [Q, P]``) with ``S`` packet *slots*; returns ``(t, prim)`` as ``[Q, P]``.
+
+    All slots step together; every ``accel.refill`` steps the finished slots write their
+    results back and take the next packets of the queue (a prefix sum over finished slots
+    numbers them), so the batch stays full of busy packets until the queue runs dry, and one
+    ``while_loop`` (one compilation) serves any ray count.
+    """
+    q, p = t0.shape
+    m = accel.nodes.shape[0] // accel.layouts
+    s = min(q, max(64, q // accel.slot_div))
+    start = _record(t0, jnp.full(t0.shape, -1, jnp.int32))
+    carry = (jnp.int32(0), jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
+             tuple(x[..., :s, :] for x in rays), start[:s], jnp.zeros((q + 1, p), start.dtype))
+
+    def refill(c):
+        it, nxt, pid, node, slot, rec, out = c
+        done = node >= m
+        out = out.at[jnp.where(done, pid, q)].set(rec)     # row q collects the rest
+        new = nxt + jnp.cumsum(done.astype(jnp.int32)) - 1
+        take = done & (new < q)
+        src = jnp.minimum(new, q - 1)
+        slot = tuple(jnp.where(take[:, None], x[..., src, :], y) for x, y in zip(rays, slot))
+        rec = jnp.where(take[:, None], start[src], rec)
+        pid = jnp.where(done, jnp.where(take, new, q), pid)
+        node = jnp.where(take, 0, node)
+        nxt = jnp.minimum(nxt + jnp.sum(done.astype(jnp.int32)), q)
+        return it, nxt, pid, node, slot, rec, out
+
+    def body(c):
+        it, nxt, pid, node, slot, rec, out = c
+        node, rec = _step(accel, node, slot, rec, any_hit)
+        c = (it + 1, nxt, pid, node, slot, rec, out)
+        due = (it % accel.refill == accel.refill - 1) | ~jnp.any(node < m)
+        return lax.cond(due, refill, lambda c: c, c)
+
+    return _unpack(lax.while_loop(lambda c: jnp.any(c[2] < q), body, carry)[6][:q])
+
+
+def _bvh(accel, o, d, rs, t, any_hit):
+    """Packets of consecutive rays, traversed to completion; returns ``(t, prim)``."""
+    n = t.shape[0]
+    q = -(-n // accel.packet)
+    pad = q * accel.packet - n
+    # Padding rays get tmax = -1, so every box test fails for them.
+    o, d, rs = (jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)]) for x in (o, d, rs))
+    t = jnp.pad(t, (0, pad), constant_values=-1.0)
+    shape = (q, accel.packet)
+    rays = (o.reshape(3, *shape), d.reshape(3, *shape), _inverse(d).reshape(3, *shape),
+            rs.reshape(shape))
+    t, prim = _persistent(accel, rays, t.reshape(shape), any_hit)
+    return t.reshape(-1)[:n], prim.reshape(-1)[:n]
+
+
+def intersect(accel: Accel, o, d, tmax) -> Hit:
+    """Closest hit with ``0 < t < tmax`` of rays ``o, d [3, N]``; see :class:`Hit`."""
+    t = jnp.asarray(tmax, jnp.float32)
+    if accel.tris.shape[0] == 0:
+        return Hit(jnp.full(t.shape, jnp.inf), jnp.full(t.shape, -1, jnp.int32),
+                   jnp.zeros(t.shape), jnp.zeros(t.shape))
+    o = jnp.asarray(o, jnp.float32)
+    d = jnp.asarray(d, jnp.float32)
+    rs = triangle.ray_scale(o, accel.scene_scale)
+    run = _brute if accel.method == "brute" else _bvh
+    t, prim = run(accel, o, d, rs, t, False)
+    # Barycentrics of the winner: one gather and one more test (same arithmetic, same t).
+    found = prim >= 0
+    rows = accel.tris[jnp.maximum(prim, 0)].T
+    _, _, b1, b2 = triangle.intersect(rows, o, d, rs, t)
+    return Hit(jnp.where(found, t, jnp.inf), prim,
+               jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
+
+
+def occluded(accel: Accel, o, d, tmax):
+    """``bool [N]``: some triangle is hit with ``0 < t < tmax``."""
+    t = jnp.maximum(jnp.asarray(tmax, jnp.float32), 0.0)     # t < 0 marks a hit
+    if accel.tris.shape[0] == 0:
+        return jnp.zeros(t.shape, bool)
+    o = jnp.asarray(o, jnp.float32)
+    d = jnp.asarray(d, jnp.float32)
+    rs = triangle.ray_scale(o, accel.scene_scale)
+    run = _brute if accel.method == "brute" else _bvh
+    return run(accel, o, d, rs, t, True)[0] < 0

@@ -1,0 +1,99 @@
+"""The ``jaxppg`` command line (contract in DESIGN.md).
+
+    jaxppg render [SCENE.xml] [--spp N | --time SECONDS] [--integrator path|ppg]
+                  [--preset paper|improved] [--nee never|always|kickstart] [--seed S]
+                  [--set NAME=VALUE ...] [--out IMAGE.exr] [--stats STATS.json]
+
+Writes IMAGE.exr and a tonemapped IMAGE.png beside it; bad input prints one message and
+exits with status 2.
+"""
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from . import api, io
+from .guiding import parameters
+from .errors import JaxppgError
+
+# `--set` routes the guided integrator's reference parameter names there, the rest to XML.
+PPG_PARAMETERS = tuple(parameters.REFERENCE_NAMES)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise JaxppgError(message)
+
+
+def _parser():
+    p = _Parser(prog="jaxppg", description="Practical Path Guiding in JAX")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("render", help="render a Mitsuba 3 XML scene")
+    r.add_argument("scene", nargs="?", help="scene file (default: the bundled Cornell box)")
+    budget = r.add_mutually_exclusive_group()
+    budget.add_argument("--spp", type=int, help="samples per pixel (default: the scene's sample_count)")
+    budget.add_argument("--time", type=float, dest="seconds", help="time budget in seconds")
+    r.add_argument("--integrator", choices=api.INTEGRATORS,
+                   help="path or ppg (default: the scene's integrator, path unless it is guided_path)")
+    r.add_argument("--preset", choices=("paper", "improved"), help="guided integrator preset")
+    r.add_argument("--nee", choices=("never", "always", "kickstart"),
+                   help="next-event estimation (default: always for path, never for ppg; "
+                        "kickstart is ppg only)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="a guided-integrator parameter or an XML <default> parameter")
+    r.add_argument("--out", help="output EXR (default: SCENE-NAME.exr here); a PNG is written beside it")
+    r.add_argument("--stats", help="write the stats JSON here")
+    return p
+
+
+def _split_settings(items):
+    defaults, guided = {}, {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise JaxppgError(f"--set {item}: expected NAME=VALUE")
+        (guided if name in PPG_PARAMETERS else defaults)[name] = value
+    return defaults, guided
+
+
+def _render(args):
+    defaults, guided = _split_settings(args.set)
+    scene_path = args.scene or str(api.DEFAULT_SCENE)
+    out = Path(args.out or Path(scene_path).with_suffix(".exr").name)
+    if out.suffix.lower() != ".exr":
+        raise JaxppgError(f"--out {out}: the image is written as OpenEXR; use a .exr name")
+    scene = api.load_scene(scene_path, **defaults)
+    image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
+                              integrator=args.integrator, nee=args.nee, seed=args.seed,
+                              preset=args.preset, params=guided)
+    io.write_exr(out, image)
+    io.write_png(out.with_suffix(".png"), image)
+    if args.stats:
+        io.write_json(args.stats, stats)
+    print(f"{out}: {stats['width']}x{stats['height']}, {stats['spp']} spp in "
+          f"{stats['render_seconds']:.2f} s ({stats['paths_per_second'] / 1e6:.3f} Mpaths/s, "
+          f"compile {stats['compile_seconds']:.1f} s, {stats['device']})")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"jaxppg: warning: {message}", file=sys.stderr)
+
+
+def main(argv=None):
+    warnings.showwarning = _show_warning
+    try:
+        args = _parser().parse_args(argv)
+        if args.command == "render":
+            _render(args)
+    except JaxppgError as e:
+        print(f"jaxppg: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxppg: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

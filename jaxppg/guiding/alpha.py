@@ -1,0 +1,145 @@
+"""Learning the BSDF selection probability α = sigmoid(θ) by gradient descent (PPG-SPEC §5).
+
+A direction at a vertex in spatial leaf l is drawn from the mixture
+p_final = α p_bsdf + (1 − α) p_guide. The KL divergence D(p_ideal ‖ p_final), with
+p_ideal ∝ F = L·f·cos, has the one-sample gradient, for a direction drawn from density q,
+
+    ∂D/∂α ≈ −(F / q) · (p_bsdf − p_guide) / p_final,
+
+which is the gradient of the surrogate  −(F / q) · log p_final(α)  with F / q held fixed.
+The variance objective ∫F²/p_final gives  (F² / q) / p_final(α)  likewise. So the objective
+below is written as a function of θ, and `jax.grad` of it *is* the estimator of the spec;
+the chain rule through the sigmoid supplies α(1 − α), and the L2 term 0.005 θ² adds 0.01 θ.
+
+α and 1 − α are formed as exp(log_sigmoid(±θ)), so their derivatives stay accurate where
+α rounds to 0 or 1 in float32 (θ near the clamp ±20).
+"""
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+LOSSES = ("none", "kl", "var")
+LEARNING_RATE = 0.01
+L2_WEIGHT = 0.01
+THETA_LIMIT = 20.0
+# Largest per-leaf gradient magnitude passed to Adam; beyond it the second moment would
+# overflow float32 (Adam's step hardly depends on the gradient's scale).
+MAX_GRADIENT = 1e15
+
+
+class SelectionSamples(NamedTuple):
+    """Training data for α: one row per recorded vertex (all ``[N]``)."""
+    leaf: jnp.ndarray      # int32 spatial leaf of the vertex
+    weight: jnp.ndarray    # statistical weight of the record
+    product: jnp.ndarray   # F = L·f·cos (scalar, channel average), ≥ 0
+    sample_pdf: jnp.ndarray  # q: density the direction was actually drawn from
+    p_bsdf: jnp.ndarray
+    p_guide: jnp.ndarray
+
+
+def selection_probability(theta):
+    """α = sigmoid(θ)."""
+    return jax.nn.sigmoid(theta)
+
+
+def mixture_pdf(theta, p_bsdf, p_guide):
+    """p_final = α p_bsdf + (1 − α) p_guide, α = sigmoid(θ)."""
+    return jnp.exp(jax.nn.log_sigmoid(theta)) * p_bsdf + jnp.exp(jax.nn.log_sigmoid(-theta)) * p_guide
+
+
+def usable(samples: SelectionSamples):
+    """Records that train: F > 0, q > 0, finite, with a positive density under some α."""
+    s = samples
+    finite = jnp.isfinite(s.product) & jnp.isfinite(s.sample_pdf) & jnp.isfinite(s.p_bsdf) & jnp.isfinite(s.p_guide)
+    return finite & (s.product > 0) & (s.sample_pdf > 0) & (s.weight > 0) & (jnp.maximum(s.p_bsdf, s.p_guide) > 0)
+
+
+def sample_objective(theta, samples: SelectionSamples, loss: str):
+    """Per-record surrogate objective at per-record parameters ``theta[N]`` (0 where unusable)."""
+    ok = usable(samples)
+    q = jnp.where(ok, samples.sample_pdf, 1.0)
+    f = jnp.where(ok, samples.product, 0.0)
+    p = mixture_pdf(theta, samples.p_bsdf, samples.p_guide)
+    p = jnp.where(ok & (p > 0), p, 1.0)
+    if loss == "kl":
+        value = -jax.lax.stop_gradient(f / q) * jnp.log(p)
+    elif loss == "var":
+        value = jax.lax.stop_gradient(f * f / q) / p
+    else:
+        raise ValueError(f"bsdfSamplingFractionLoss '{loss}': choose kl or var")
+    return jnp.where(ok, value, 0.0)
+
+
+def leaf_weights(samples: SelectionSamples, num_leaves: int):
+    """Total statistical weight of the usable records of each leaf ``[L]``."""
+    w = jnp.where(usable(samples), samples.weight, 0.0)
+    return jax.ops.segment_sum(w, samples.leaf, num_segments=num_leaves)
+
+
+def objective(theta, samples: SelectionSamples, loss: str):
+    """Σ_l [ Σ_{i∈l} w_i J_i(θ_l) / Σ_{i∈l} w_i + ½·0.01·θ_l² ] over leaves with records.
+
+    Its gradient with respect to θ_l is leaf l's weight-averaged gradient plus 0.01 θ_l.
+    """
+    num_leaves = theta.shape[0]
+    per_record = sample_objective(theta[samples.leaf], samples, loss) * samples.weight
+    total = jax.ops.segment_sum(per_record, samples.leaf, num_segments=num_leaves)
+    weight = leaf_weights(samples, num_leaves)
+    trained = weight > 0
+    averaged = jnp.where(trained, total / jnp.where(trained, weight, 1.0), 0.0)
+    return jnp.sum(averaged + jnp.where(trained, 0.5 * L2_WEIGHT * theta * theta, 0.0))
+
+
+def optimizer():
+    """Adam(0.01, β = (0.9, 0.999), ε = 1e-8), applied per leaf (vmapped over θ[L])."""
+    return optax.adam(LEARNING_RATE, b1=0.9, b2=0.999, eps=1e-8)
+
+
+def init_state(num_leaves: int):
+    """Per-leaf Adam state: its own step count and moments for every leaf."""
+    return jax.vmap(optimizer().init)(jnp.zeros((num_leaves,), jnp.float32))
+
+
+def step(theta, state, samples: SelectionSamples, loss: str):
+    """One Adam step for every leaf that has usable records; the others keep θ and moments.
+
+    Returns ``(theta, state, trained[L] bool)``; θ is clamped to [−20, 20].
+    """
+    grad = jax.grad(objective)(theta, samples, loss)
+    grad = jnp.clip(jnp.where(jnp.isfinite(grad), grad, 0.0), -MAX_GRADIENT, MAX_GRADIENT)
+    updates, new_state = jax.vmap(optimizer().update)(grad, state)
+    trained = leaf_weights(samples, theta.shape[0]) > 0
+    new_theta = jnp.clip(theta + updates, -THETA_LIMIT, THETA_LIMIT)
+    keep = lambda new, old: jnp.where(trained.reshape(trained.shape + (1,) * (new.ndim - 1)), new, old)
+    return jnp.where(trained, new_theta, theta), jax.tree.map(keep, new_state, state), trained
+
+
+def train(theta, state, samples: SelectionSamples, loss: str):
+    """Train on a pass's records at the reference's cadence: one Adam step per record.
+
+    The reference updates each leaf sequentially, record by record. Here the records are
+    grouped by leaf, and step j updates, in one vectorised step, every leaf with a j-th
+    usable record, so each leaf takes exactly as many steps as it has records (the steps
+    run for the largest count, which the S-tree's split rule keeps to a few thousand per
+    pass). What differs from the reference is only that a pass's directions were all drawn
+    with the α of the pass's start.
+    """
+    num_leaves = theta.shape[0]
+    ok = usable(samples)
+    key = jnp.where(ok, samples.leaf, num_leaves)           # unusable records sort last
+    order = jnp.argsort(key)
+    sorted_samples = jax.tree.map(lambda a: a[order], samples)
+    counts = jax.ops.segment_sum(ok.astype(jnp.int32), samples.leaf, num_segments=num_leaves)
+    starts = jnp.cumsum(counts) - counts
+
+    def one(j, carry):
+        theta, state = carry
+        index = jnp.minimum(starts + j, samples.leaf.shape[0] - 1)
+        batch = jax.tree.map(lambda a: a[index], sorted_samples)
+        batch = batch._replace(weight=jnp.where(j < counts, batch.weight, 0.0))
+        theta, state, _ = step(theta, state, batch, loss)
+        return theta, state
+
+    return jax.lax.fori_loop(0, jnp.max(counts), one, (theta, state))

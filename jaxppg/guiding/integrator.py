@@ -1,0 +1,214 @@
+"""The guided path tracer (`ppg`): iterative learning of the SD-tree and α (PPG-SPEC §2–§7).
+
+Per iteration k: refine the SD-tree (split rule and D-tree rebuild), render 2^k passes of
+`sppPerPass` samples per pixel, each pass one compiled call that traces the paths with
+guided sampling and, except in the final iteration, splats the vertex records into the
+building trees and trains α; then build (the building trees become the sampling trees).
+Iteration 0 samples the BSDF alone. The final image combines the iterations' images
+(`combine`), with each iteration's variance estimate and weight in the stats.
+
+NEE: `never`, `always`, or `kickstart` (on for the first 128 spp; records made while it is on
+get statistical weight ½).
+"""
+import time
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import JaxppgError
+from ..render import film as film_ops
+from ..render.camera import generate_rays
+from ..render.driver import device_name, path_settings
+from ..render.path import PathSettings, trace
+from ..render.progress import Progress
+from . import alpha, combine, refine, schedule, sdtree, splat
+from .mixture import Guide
+from .parameters import REFERENCE_NAMES, GuidingParameters
+from .records import training_data
+
+KICKSTART_SPP = 128
+UNBOUNDED_RECORDED_VERTICES = 16
+
+
+class GuidedRender(NamedTuple):
+    image: np.ndarray      # [H, W, 3] combined image
+    variance: np.ndarray   # [H, W, 3] its estimated variance per pixel and channel
+    stats: dict
+    tree: sdtree.SDTree    # the SD-tree after the last build
+
+
+class _Learned:
+    """The per-leaf payload: θ and its per-leaf Adam state (children inherit it on a split)."""
+
+    @staticmethod
+    def new(capacity):
+        return (jnp.zeros((capacity,), jnp.float32), alpha.init_state(capacity))
+
+
+def selection_probabilities(tree, params: GuidingParameters):
+    """α per spatial node: sigmoid(θ), or the fixed `bsdfSamplingFraction` when not learned."""
+    theta = tree.payload[0]
+    if params.bsdf_sampling_fraction_loss == "none":
+        return jnp.full(theta.shape, params.bsdf_sampling_fraction, jnp.float32)
+    return alpha.selection_probability(theta)
+
+
+def _train(tree, data, key, built, params: GuidingParameters):
+    tree, rejected = splat.record(tree, data.position, data.direction, data.irradiance,
+                                   data.weight, key, params.spatial_filter, params.directional_filter)
+    if params.bsdf_sampling_fraction_loss != "none":
+        theta, state = tree.payload
+        selection = data.selection._replace(weight=jnp.where(built, data.selection.weight, 0.0))
+        theta, state = alpha.train(theta, state, selection, params.bsdf_sampling_fraction_loss)
+        tree = sdtree.with_payload(tree, (theta, state))
+    return tree, rejected
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def guided_pass(arrays, settings: PathSettings, params: GuidingParameters, width, height,
+                tree, film, key, built, nee_on, train, record_weight):
+    """One pass: sppPerPass paths per pixel, traced with the guide, then (if ``train``)
+    recorded into the building trees and used to train α. Returns the new tree and film and
+    ``(rays, rejected records, Σα, number of guided vertices)``."""
+    m = params.spp_per_pass
+    num_pixels = width * height
+    pixel = jnp.arange(m * num_pixels, dtype=jnp.int32) % num_pixels
+    k_jitter, k_trace, k_splat = jax.random.split(key, 3)
+    origin, direction = generate_rays(arrays.camera, width, height, pixel,
+                                      jax.random.uniform(k_jitter, (2, m * num_pixels)))
+    a = selection_probabilities(tree, params)
+    guide = Guide(tree=tree, alpha=a, built=built, nee_on=nee_on)
+    radiance, rays, rec = trace(arrays, settings, k_trace, origin, direction, guide)
+    film = film_ops.accumulate(film, radiance)
+    smooth = rec.valid & ~rec.delta
+    alpha_sum = jnp.sum(jnp.where(smooth, a[rec.leaf], 0.0))
+    data = training_data(rec, record_weight)
+    tree, rejected = jax.lax.cond(train, lambda t: _train(t, data, k_splat, built, params),
+                                  lambda t: (t, jnp.int32(0)), tree)
+    return tree, film, (rays, rejected, alpha_sum, jnp.sum(smooth))
+
+
+def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
+    """K: path vertices that sample a direction, max_depth − 1 (16 when unbounded)."""
+    if params.max_recorded_vertices:
+        return params.max_recorded_vertices
+    if settings.max_depth < 0:
+        return UNBOUNDED_RECORDED_VERTICES
+    return max(1, settings.max_depth - 1)
+
+
+def _tree_size(tree):
+    leaves = int(jnp.sum(sdtree.is_leaf(tree)))
+    return leaves, int(tree.sampling.count)
+
+
+def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="never", seed=0,
+               progress=None, tree_config=None):
+    """Render with the guided integrator (see `GuidedRender` for what it returns)."""
+    if nee not in ("never", "always", "kickstart"):
+        raise JaxppgError(f"--nee {nee}: choose never, always or kickstart")
+    base = path_settings(scene, "never" if nee == "never" else "always")
+    settings = base._replace(record_vertices=recorded_vertices(base, params))
+    if seconds is None and spp is None:
+        spp = scene.description.spp
+    if spp is not None and spp < 1:
+        raise JaxppgError(f"--spp {spp}: must be at least 1")
+    if seconds is not None and not seconds > 0:
+        raise JaxppgError(f"--time {seconds}: must be a positive number of seconds")
+    width, height = scene.width, scene.height
+    m = params.spp_per_pass
+    config = tree_config or sdtree.SDTreeConfig()
+    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config, _Learned.new(config.spatial_capacity))
+    root = jax.random.key(seed)
+    film = film_ops.empty_film(width * height)
+
+    t0 = time.perf_counter()
+    flags = (jnp.asarray(False), jnp.asarray(nee != "never"), jnp.asarray(True), jnp.float32(1.0))
+    compiled = guided_pass.lower(scene.arrays, settings, params, width, height, tree, film, root,
+                                 *flags).compile()
+    compile_seconds = time.perf_counter() - t0
+
+    plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
+    total_passes = None if plan is None else sum(plan)
+    bar = progress if progress is not None else Progress(None if plan is None else total_passes * m, seconds)
+    images, image_variances, spps, variances, iterations = [], [], [], [], []
+    done_passes, rays, rejected, k = 0, 0, 0, 0
+    t_start = time.perf_counter()
+    while True:
+        if plan is not None:
+            passes, final = plan[k], k == len(plan) - 1
+        else:
+            # time budget: the final iteration is the one after which a twice-as-long one
+            # would not fit; it renders until the time is spent
+            elapsed = time.perf_counter() - t_start
+            passes = 2 ** k
+            final = done_passes > 0 and seconds - elapsed < 3 * passes * elapsed / done_passes
+        t_iter = time.perf_counter()
+        tree, refine_stats = refine.refine(tree, k, m, params.s_tree_threshold, params.d_tree_threshold)
+        built = jnp.asarray(k > 0)
+        film = film_ops.empty_film(width * height)
+        alpha_sum, alpha_count, p = 0.0, 0, 0
+
+        def more():
+            if final and plan is None:
+                return p == 0 or time.perf_counter() - t_start < seconds
+            return p < passes
+
+        while more():
+            nee_on = nee == "always" or (nee == "kickstart" and (done_passes + 1) * m <= KICKSTART_SPP)
+            record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
+            key = jax.random.fold_in(root, done_passes)
+            tree, film, (r, rej, a_sum, a_count) = compiled(
+                scene.arrays, tree, film, key, built, jnp.asarray(nee_on), jnp.asarray(not final),
+                jnp.float32(record_weight))
+            rays += int(r)
+            rejected += int(rej)
+            alpha_sum += float(a_sum)
+            alpha_count += int(a_count)
+            p += 1
+            done_passes += 1
+            bar.update(done_passes * m)
+        if not final:
+            tree = refine.build(tree)
+        images.append(film_ops.mean(film))
+        image_variances.append(film_ops.sample_variance(film) / jnp.maximum(film.samples, 1))
+        spps.append(int(film.samples))
+        variances.append(float(combine.iteration_variance(film)))
+        leaves, nodes = _tree_size(tree)
+        iterations.append({"spp": spps[-1], "seconds": time.perf_counter() - t_iter,
+                           "variance": variances[-1] if np.isfinite(variances[-1]) else None,
+                           "mean_bsdf_fraction": alpha_sum / alpha_count if alpha_count else None,
+                           "stree_leaves": leaves, "dtree_nodes": nodes,
+                           "stree_overflow": bool(refine_stats.spatial_overflow),
+                           "dtree_overflow": bool(refine_stats.dir_overflow)})
+        k += 1
+        if final:
+            break
+        if params.sample_combination == "automatic" and plan is not None:
+            left = sum(plan[k:])
+            if schedule.stop_learning(variances, plan[:k], left):
+                plan = plan[:k] + [left]
+    image, variance, weights = combine.combine(jnp.stack(images), jnp.stack(image_variances),
+                                               jnp.asarray(spps), jnp.asarray(variances),
+                                               params.sample_combination)
+    render_seconds = time.perf_counter() - t_start
+    bar.close()
+    for it, w in zip(iterations, np.asarray(weights)):
+        it["weight"] = float(w)
+    done_spp = done_passes * m
+    stats = {
+        "scene": scene.description.path, "integrator": "ppg", "spp": done_spp,
+        "width": width, "height": height, "compile_seconds": compile_seconds,
+        "render_seconds": render_seconds,
+        "paths_per_second": done_spp * width * height / max(render_seconds, 1e-9),
+        "device": device_name(), "nee": nee, "seed": seed,
+        "max_depth": settings.max_depth, "rr_depth": settings.rr_depth, "rays": rays,
+        "triangles": scene.num_triangles, "rejected_records": rejected,
+        "parameters": {name: getattr(params, field) for name, field in REFERENCE_NAMES.items()},
+        "iterations": iterations,
+    }
+    as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, width, height)), posinf=0.0)
+    return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=tree)

@@ -1,0 +1,72 @@
+"""One-sample MIS between the BSDF and the SD-tree at a path vertex (PPG-SPEC §3).
+
+With probability α the BSDF is sampled, otherwise the vertex's spatial leaf's sampling
+D-tree; either way the direction's density is p_final = α p_bsdf + (1 − α) p_guide and its
+weight f·cos / p_final. Delta-only BSDFs (and every vertex while the SD-tree is not built
+yet) sample the BSDF alone: p_final = p_bsdf, p_guide = 0.
+"""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .. import vecmath
+from ..render import bsdf
+from . import sdtree
+
+
+class Guide(NamedTuple):
+    """What the path tracer needs of the guiding state during one pass (a pytree)."""
+    tree: sdtree.SDTree
+    alpha: jnp.ndarray     # [S] BSDF selection probability per spatial node
+    built: jnp.ndarray     # [] bool: the sampling trees hold a learned distribution
+    nee_on: jnp.ndarray    # [] bool: next-event estimation in this pass (kickstart switches it)
+
+
+class VertexSample(NamedTuple):
+    direction: jnp.ndarray  # [3, N] world
+    weight: jnp.ndarray     # [3, N] f·cos / p_final (delta: the lobe's weight)
+    pdf: jnp.ndarray        # [N] p_final (delta: the lobe probability)
+    delta: jnp.ndarray      # [N] bool
+    f_cos: jnp.ndarray      # [3, N] f·cos (delta: weight · lobe probability)
+    p_bsdf: jnp.ndarray     # [N]
+    p_guide: jnp.ndarray    # [N]
+    leaf: jnp.ndarray       # [N] spatial leaf of the vertex
+
+
+def guided_here(guide: Guide, mats, mid):
+    """``bool [N]``: the vertex samples the mixture (smooth BSDF and a built tree)."""
+    return bsdf.is_smooth(mats, mid) & guide.built
+
+
+def mis_pdf(guide: Guide, mats, mid, leaf, wi, wo_local, wo_world):
+    """p_final of given directions (for weighting NEE samples)."""
+    p_bsdf = bsdf.pdf(mats, mid, wi, wo_local)
+    a = guide.alpha[leaf]
+    mixed = a * p_bsdf + (1 - a) * sdtree.pdf(guide.tree, leaf, wo_world)
+    return jnp.where(guided_here(guide, mats, mid), mixed, p_bsdf)
+
+
+def sample(guide: Guide, mats, mid, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -> VertexSample:
+    """Draw the continuation direction at vertices in spatial ``leaf[N]`` with shading
+    ``frame = (s, t, n)``; ``wi`` local."""
+    guided = guided_here(guide, mats, mid)
+    a = guide.alpha[leaf]
+    bs = bsdf.sample(mats, mid, wi, u_lobe, u_dir)
+    w_guide, _ = sdtree.sample(guide.tree, leaf, u_guide)
+    use_guide = guided & (u_select >= a)
+    wo_local = jnp.where(use_guide, vecmath.to_local(w_guide, *frame), bs.wo)
+    direction = jnp.where(use_guide, w_guide, vecmath.to_world(bs.wo, *frame))
+    f_cos, p_bsdf = bsdf.eval_pdf(mats, mid, wi, wo_local)
+    p_guide = sdtree.pdf(guide.tree, leaf, direction)
+    p_final = a * p_bsdf + (1 - a) * p_guide
+    ok = p_final > 0
+    weight = jnp.where(ok, f_cos / jnp.where(ok, p_final, 1.0), 0.0)
+    return VertexSample(
+        direction=direction,
+        weight=jnp.where(guided, weight, bs.weight),
+        pdf=jnp.where(guided, p_final, bs.pdf),
+        delta=bs.delta,
+        f_cos=jnp.where(guided, f_cos, bs.weight * bs.pdf),
+        p_bsdf=jnp.where(guided, p_bsdf, bs.pdf),
+        p_guide=jnp.where(guided, p_guide, 0.0),
+        leaf=leaf)

@@ -1,0 +1,105 @@
+"""Per-path vertex records for training the SD-tree and α (PPG-SPEC §4).
+
+A pass keeps, for the first K vertices of each of its N paths, ``[K, N]`` arrays of what the
+vertex knew when it sampled its continuation direction ω: position, ω, the throughput
+*after* the vertex (β·f·cos/p_final), f·cos, p_final, p_bsdf, p_guide, its leaf, and whether
+the lobe was a delta. Every radiance contribution c found later along the path is credited to
+the vertices before it: ``credit[e] += c`` means "for vertices with index < e", and the
+radiance arriving after vertex i is the exclusive reverse cumulative sum Σ_{e > i} credit[e].
+NEE at vertex j credits vertices < j; an emitter hit by ω_{j−1} credits vertices < j, or,
+when it was MIS-weighted against NEE, vertices < j − 1 (vertex j − 1's own emitter hit is left
+out, as the reference does: NEE covers it).
+
+Local radiance per channel = later radiance / throughput (0 where throughput·p_final < 1e-4,
+the reference's cut-off); the recorded scalar is its channel average L, the D-tree gets
+(L / p_final)·weight, and α trains on F = L · mean(f·cos).
+"""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .. import vecmath
+
+from .alpha import SelectionSamples
+
+MIN_THROUGHPUT_PDF = 1e-4
+
+
+class VertexRecords(NamedTuple):
+    position: jnp.ndarray    # [K, 3, N]
+    direction: jnp.ndarray   # [K, 3, N]
+    throughput: jnp.ndarray  # [K, 3, N] after the vertex's sampling weight
+    f_cos: jnp.ndarray       # [K, 3, N]
+    pdf: jnp.ndarray         # [K, N] p_final
+    p_bsdf: jnp.ndarray      # [K, N]
+    p_guide: jnp.ndarray     # [K, N]
+    leaf: jnp.ndarray        # [K, N] int32
+    delta: jnp.ndarray       # [K, N] bool
+    valid: jnp.ndarray       # [K, N] bool: the vertex exists
+    credit: jnp.ndarray      # [K + 1, 3, N] contributions for the vertices before index e
+
+
+def empty(max_vertices: int, n: int) -> VertexRecords:
+    k = max_vertices
+    z3 = jnp.zeros((k, 3, n), jnp.float32)
+    z = jnp.zeros((k, n), jnp.float32)
+    return VertexRecords(position=z3, direction=z3, throughput=z3, f_cos=z3, pdf=z, p_bsdf=z,
+                         p_guide=z, leaf=jnp.zeros((k, n), jnp.int32), delta=jnp.zeros((k, n), bool),
+                         valid=jnp.zeros((k, n), bool), credit=jnp.zeros((k + 1, 3, n), jnp.float32))
+
+
+def write_vertex(rec: VertexRecords, index, active, position, sample, throughput) -> VertexRecords:
+    """Store vertex ``index`` (a traced scalar; ignored when ≥ K) of the active paths."""
+    k = rec.pdf.shape[0]
+    slot = jnp.minimum(index, k - 1)
+    keep = active & (index < k)
+
+    def put(arr, value):
+        old = arr[slot]
+        mask = keep.reshape((1,) * (old.ndim - 1) + keep.shape) if old.ndim > 1 else keep
+        return arr.at[slot].set(jnp.where(mask, value, old))
+
+    return rec._replace(position=put(rec.position, position), direction=put(rec.direction, sample.direction),
+                        throughput=put(rec.throughput, throughput), f_cos=put(rec.f_cos, sample.f_cos),
+                        pdf=put(rec.pdf, sample.pdf), p_bsdf=put(rec.p_bsdf, sample.p_bsdf),
+                        p_guide=put(rec.p_guide, sample.p_guide), leaf=put(rec.leaf, sample.leaf),
+                        delta=put(rec.delta, sample.delta), valid=put(rec.valid, True))
+
+
+def credit(rec: VertexRecords, before, contribution) -> VertexRecords:
+    """Credit ``contribution [3, N]`` to the vertices with index < ``before`` (traced, ≥ 0)."""
+    slot = jnp.clip(before, 0, rec.credit.shape[0] - 1)
+    return rec._replace(credit=rec.credit.at[slot].add(contribution))
+
+
+class Training(NamedTuple):
+    """Flattened ``[K·N]`` training data of a pass."""
+    position: jnp.ndarray    # [3, M]
+    direction: jnp.ndarray   # [3, M]
+    irradiance: jnp.ndarray  # [M] (L / p_final): the D-tree's value
+    weight: jnp.ndarray      # [M] statistical weight (0: not recorded into the D-tree)
+    selection: SelectionSamples
+
+
+def _flat(a):
+    """``[K, N] -> [K·N]``, ``[K, 3, N] -> [3, K·N]`` (vertex-major within each path batch)."""
+    return a.reshape(-1) if a.ndim == 2 else jnp.moveaxis(a, 1, 0).reshape(a.shape[1], -1)
+
+
+def training_data(rec: VertexRecords, record_weight) -> Training:
+    """Local radiance at every vertex, as D-tree records and α samples (all finite)."""
+    later = jnp.cumsum(rec.credit[::-1], axis=0)[::-1][1:]          # Σ_{e > i} credit[e]
+    per_channel = rec.valid[:, None] & (rec.throughput * rec.pdf[:, None] > MIN_THROUGHPUT_PDF)
+    local = jnp.where(per_channel, later / jnp.where(per_channel, rec.throughput, 1.0), 0.0)
+    radiance = vecmath.mean3(jnp.moveaxis(local, 1, 0))
+    has_pdf = rec.valid & (rec.pdf > 0)
+    irradiance = jnp.where(has_pdf, radiance / jnp.where(has_pdf, rec.pdf, 1.0), 0.0)
+    ok = has_pdf & jnp.isfinite(irradiance) & jnp.isfinite(radiance)
+    product = jnp.where(ok, radiance * vecmath.mean3(jnp.moveaxis(rec.f_cos, 1, 0)), 0.0)
+    selection = SelectionSamples(leaf=_flat(rec.leaf), weight=_flat(jnp.where(ok, record_weight, 0.0)),
+                                 product=_flat(product), sample_pdf=_flat(rec.pdf),
+                                 p_bsdf=_flat(rec.p_bsdf), p_guide=_flat(rec.p_guide))
+    return Training(position=_flat(rec.position), direction=_flat(rec.direction),
+                    irradiance=_flat(jnp.where(ok, irradiance, 0.0)),
+                    weight=_flat(jnp.where(ok & ~rec.delta, record_weight, 0.0)),
+                    selection=selection)

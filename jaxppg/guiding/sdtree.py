@@ -1,0 +1,286 @@
+"""The SD-tree as fixed-capacity arrays: layout, construction, leaf lookup, pdf and sampling.
+
+Spatial tree (S-tree). A binary tree over the scene cube (the bounding box enlarged to a
+cube anchored at its minimum corner, as in the reference). Node 0 is the root; a split node
+``n`` has its two children at ``s_child[n]`` and ``s_child[n] + 1`` (allocated in pairs, so a
+first child has an odd index), ``s_child[n] = -1`` for a leaf. A node at depth d splits along
+axis ``d mod 3`` (x -> y -> z). Node boxes are stored in cube units ([0, 1]^3, exact dyadic
+numbers), ``s_lo``/``s_hi`` ``[3, S]``. Depth is capped at :data:`MAX_SPATIAL_DEPTH`.
+
+Directional trees (D-trees). Two node pools of equal capacity D, ``sampling`` and
+``building`` (:class:`DTreePool`). A node has four quadrants; quadrant index bit 0 is set for
+u >= 1/2 and bit 1 for v >= 1/2 (coordinates rescaled into the quadrant at each level).
+``child[n, i]`` is the node subdividing quadrant i (-1: a leaf quadrant) and ``sums[n, i]`` the
+energy recorded in quadrant i. ``up[n] = 4 * parent + slot`` (-1 for a root) and ``depth[n]``
+(root = 1; a node at depth d has quadrants of side 2^-d; depth <= :data:`MAX_DIR_DEPTH`).
+Every spatial leaf ``l`` owns the D-trees rooted at ``samp_root[l]`` and ``build_root[l]``,
+with statistical weights ``samp_weight[l]`` / ``build_weight[l]``. The two children of a
+spatial split share their parent's sampling tree (it is read-only until the next build).
+
+Densities. With s_i the quadrant sums of a node, the density on the unit square is
+p(u, v) = prod over the levels of 4 s_i / (s_0 + s_1 + s_2 + s_3) (0 where s_i = 0), and per
+steradian p / 4π (:mod:`~jaxppg.guiding.directions`). A leaf whose sampling tree has no
+energy or no weight is uniform, 1 / 4π. :func:`sample` warps ``u[2, N]`` hierarchically: at
+each level the u-half is chosen with the first number by the column sums and the v-half
+with the second by the sums within the column, and both numbers are rescaled into the choice.
+
+Payload. ``payload`` is any pytree of arrays with leading dimension S (by default
+:class:`Selection`: θ, Adam moments and step count, all zero); a spatial split copies the
+parent's rows into both children.
+
+Capacities are the arrays' shapes, so every function derives them statically under jit.
+"""
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import JaxppgError
+from .directions import INV_FOUR_PI, ONE_MINUS, from_square, to_square
+
+MAX_DIR_DEPTH = 20
+MAX_SPATIAL_DEPTH = 60
+
+
+class SDTreeConfig(NamedTuple):
+    """Capacities (Python ints). Defaults fit the bundled small scenes.
+
+    ``spatial_capacity``: S-tree nodes (leaves <= (S + 1) / 2); ``dir_capacity``: nodes in
+    each of the two D-tree pools (all leaves together); 40 bytes per node and pool.
+    """
+    spatial_capacity: int = 4095
+    dir_capacity: int = 2 ** 19
+
+
+class DTreePool(NamedTuple):
+    """A pool of D-tree nodes; see the module docstring."""
+    child: jax.Array   # int32 [D, 4]
+    sums: jax.Array    # float32 [D, 4]
+    up: jax.Array      # int32 [D]
+    depth: jax.Array   # int32 [D]
+    count: jax.Array   # int32 [] nodes in use
+
+
+class Selection(NamedTuple):
+    """Default per-leaf payload: selection parameter θ and its Adam state."""
+    theta: jax.Array    # float32 [S]
+    adam_m: jax.Array   # float32 [S]
+    adam_v: jax.Array   # float32 [S]
+    steps: jax.Array    # int32 [S]
+
+
+class SDTree(NamedTuple):
+    """Device-side SD-tree; see the module docstring for the layout."""
+    cube_lo: jax.Array       # float32 [3] world position of the cube's minimum corner
+    cube_size: jax.Array     # float32 [] side of the cube
+    s_child: jax.Array       # int32 [S]
+    s_parent: jax.Array      # int32 [S]
+    s_depth: jax.Array       # int32 [S]
+    s_lo: jax.Array          # float32 [3, S] node box in cube units
+    s_hi: jax.Array          # float32 [3, S]
+    s_count: jax.Array       # int32 [] spatial nodes in use
+    samp_root: jax.Array     # int32 [S] root of the sampling D-tree (leaves)
+    build_root: jax.Array    # int32 [S] root of the building D-tree (leaves)
+    samp_weight: jax.Array   # float32 [S]
+    build_weight: jax.Array  # float32 [S]
+    sampling: DTreePool
+    building: DTreePool
+    payload: Any             # pytree, leading dimension S
+
+
+def empty_pool(capacity):
+    """A pool holding one root node (four empty leaf quadrants) at index 0."""
+    return DTreePool(child=jnp.full((capacity, 4), -1, jnp.int32),
+                     sums=jnp.zeros((capacity, 4), jnp.float32),
+                     up=jnp.full((capacity,), -1, jnp.int32),
+                     depth=jnp.zeros((capacity,), jnp.int32).at[0].set(1),
+                     count=jnp.int32(1))
+
+
+def default_payload(spatial_capacity):
+    """:class:`Selection` of zeros for ``spatial_capacity`` nodes."""
+    z = jnp.zeros((spatial_capacity,), jnp.float32)
+    return Selection(theta=z, adam_m=z, adam_v=z, steps=jnp.zeros((spatial_capacity,), jnp.int32))
+
+
+def new(bbox_min, bbox_max, config=SDTreeConfig(), payload=None):
+    """An SD-tree with one spatial leaf whose D-trees are single empty roots.
+
+    The cube is anchored at ``bbox_min`` with side max(bbox_max - bbox_min) (1 if the box is
+    degenerate). Call :func:`jaxppg.guiding.refine.refine` before the first recording (as the
+    reference calls ``resetSDTree`` before every iteration) to get the uniform initial
+    D-tree topology.
+    """
+    s_cap, d_cap = int(config.spatial_capacity), int(config.dir_capacity)
+    if s_cap < 1 or d_cap < (s_cap + 1) // 2:
+        raise JaxppgError(f"SD-tree capacities: need spatial_capacity >= 1 and dir_capacity >= "
+                          f"(spatial_capacity + 1) / 2 (one root per leaf), got {s_cap}, {d_cap}")
+    lo = np.asarray(bbox_min, np.float64).reshape(3)
+    hi = np.asarray(bbox_max, np.float64).reshape(3)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
+        raise JaxppgError(f"SD-tree bounding box must be finite with max >= min, got {lo}, {hi}")
+    size = float(np.max(hi - lo))
+    size = size if size > 0 else 1.0
+    payload = default_payload(s_cap) if payload is None else payload
+    _check_payload(payload, s_cap)
+    zeros_i = jnp.zeros((s_cap,), jnp.int32)
+    return SDTree(cube_lo=jnp.asarray(lo, jnp.float32), cube_size=jnp.float32(size),
+                  s_child=jnp.full((s_cap,), -1, jnp.int32),
+                  s_parent=jnp.full((s_cap,), -1, jnp.int32),
+                  s_depth=zeros_i,
+                  s_lo=jnp.zeros((3, s_cap), jnp.float32),
+                  s_hi=jnp.zeros((3, s_cap), jnp.float32).at[:, 0].set(1.0),
+                  s_count=jnp.int32(1),
+                  samp_root=zeros_i, build_root=zeros_i,
+                  samp_weight=jnp.zeros((s_cap,), jnp.float32),
+                  build_weight=jnp.zeros((s_cap,), jnp.float32),
+                  sampling=empty_pool(d_cap), building=empty_pool(d_cap),
+                  payload=payload)
+
+
+def _check_payload(payload, s_cap):
+    for a in jax.tree.leaves(payload):
+        if a.ndim < 1 or a.shape[0] != s_cap:
+            raise JaxppgError(f"SD-tree payload arrays need leading dimension {s_cap}, got {a.shape}")
+
+
+def with_payload(tree, payload):
+    """``tree`` with its per-leaf payload replaced (any pytree, leading dimension S)."""
+    _check_payload(payload, tree.s_child.shape[0])
+    return tree._replace(payload=payload)
+
+
+def is_leaf(tree):
+    """``bool[S]``: node in use and not split."""
+    idx = jnp.arange(tree.s_child.shape[0])
+    return (idx < tree.s_count) & (tree.s_child < 0)
+
+
+def to_cube(tree, x):
+    """World points ``[3, N]`` -> cube units, clamped into ``[0, 1)^3`` (NaN -> 0)."""
+    p = (x - tree.cube_lo[:, None]) / tree.cube_size
+    return jnp.clip(jnp.nan_to_num(p), 0.0, ONE_MINUS)
+
+
+def leaf_of(tree, p):
+    """Leaf index ``[N]`` containing cube-unit points ``p [3, N]`` (a while loop over depth).
+
+    Lanes still descending at step i are all at depth i, so the split axis i mod 3 is a scalar.
+    """
+    def body(s):
+        node, q, i, _ = s
+        ch = tree.s_child[node]
+        inner = ch >= 0
+        axis = i % 3
+        qa = q[axis] * 2.0
+        bit = qa >= 1.0
+        q = q.at[axis].set(jnp.where(inner, qa - bit, q[axis]))
+        return jnp.where(inner, ch + bit, node), q, i + 1, jnp.any(inner)
+
+    init = (jnp.zeros(p.shape[1], jnp.int32), p, jnp.int32(0), jnp.bool_(True))
+    return jax.lax.while_loop(lambda s: s[3], body, init)[0]
+
+
+@jax.jit
+def leaf_index(tree, x):
+    """Leaf containing world points ``x [3, N]`` and its world box: ``(leaf[N], lo[3,N], hi[3,N])``."""
+    leaf = leaf_of(tree, to_cube(tree, x))
+    lo = tree.cube_lo[:, None] + tree.cube_size * tree.s_lo[:, leaf]
+    hi = tree.cube_lo[:, None] + tree.cube_size * tree.s_hi[:, leaf]
+    return leaf, lo, hi
+
+
+def _is_built(tree, leaf):
+    """The leaf's sampling tree has energy and weight (otherwise it samples uniformly)."""
+    root_sum = jnp.sum(tree.sampling.sums[tree.samp_root[leaf]], axis=-1)
+    return (root_sum > 0) & (tree.samp_weight[leaf] > 0)
+
+
+def quadrant(uv):
+    """Quadrant index of square coordinates and the coordinates rescaled into it."""
+    hi = uv >= 0.5
+    return hi[0].astype(jnp.int32) + 2 * hi[1].astype(jnp.int32), jnp.where(hi, 2.0 * uv - 1.0, 2.0 * uv)
+
+
+def square_pdf(pool, root, uv):
+    """Density on the unit square of the D-trees at ``root [N]`` at ``uv [2, N]``.
+
+    The per-quadrant factors 4 s_i / Σ s are formed for the whole pool first (O(D), loop
+    invariant), so that each level of the descent is two gathers."""
+    tot = jnp.sum(pool.sums, axis=1, keepdims=True)
+    factors = jnp.where(pool.sums > 0, 4.0 * pool.sums / jnp.where(tot > 0, tot, 1.0), 0.0)
+    factors, child = factors.reshape(-1), pool.child.reshape(-1)
+
+    def body(s):
+        node, uv, factor, active, _ = s
+        q, uv = quadrant(uv)
+        k = 4 * node + q
+        f = factors[k]
+        factor = jnp.where(active, factor * f, factor)
+        ch = child[k]
+        active = active & (ch >= 0) & (f > 0)
+        return jnp.where(active, ch, node), uv, factor, active, jnp.any(active)
+
+    init = (root, uv, jnp.ones(root.shape, jnp.float32), jnp.ones(root.shape, bool), jnp.bool_(True))
+    return jax.lax.while_loop(lambda s: s[4], body, init)[2]
+
+
+@jax.jit
+def pdf(tree, leaf, w):
+    """Solid-angle density ``[N]`` of the leaves' sampling D-trees at unit directions ``w [3, N]``."""
+    p = square_pdf(tree.sampling, tree.samp_root[leaf], to_square(w))
+    return jnp.where(_is_built(tree, leaf), p, 1.0) * INV_FOUR_PI
+
+
+def _split(xi, p):
+    """Choose the upper part (``xi >= p``) and rescale ``xi`` into the chosen part."""
+    upper = xi >= p
+    lo_part = xi / jnp.where(p > 0, p, 1.0)
+    hi_part = (xi - p) / jnp.where(p < 1, 1.0 - p, 1.0)
+    return upper, jnp.clip(jnp.where(upper, hi_part, lo_part), 0.0, ONE_MINUS)
+
+
+def square_sample(pool, root, u):
+    """Hierarchical warp of ``u [2, N]`` through the D-trees at ``root``: ``(uv[2,N], p_square[N])``."""
+    n = root.shape[0]
+    sums, child = pool.sums.reshape(-1), pool.child.reshape(-1)
+
+    def body(s):
+        node, xi, origin, size, factor, active, _ = s
+        b = 4 * node
+        s0, s1, s2, s3 = sums[b], sums[b + 1], sums[b + 2], sums[b + 3]
+        tot = s0 + s1 + s2 + s3
+        safe_tot = jnp.where(tot > 0, tot, 1.0)
+        left = s0 + s2
+        right_u, xu = _split(xi[0], left / safe_tot)
+        low = jnp.where(right_u, s1, s0)
+        col = jnp.where(right_u, s1 + s3, left)
+        up_v, xv = _split(xi[1], low / jnp.where(col > 0, col, 1.0))
+        si = jnp.where(right_u, jnp.where(up_v, s3, s1), jnp.where(up_v, s2, s0))
+        f = jnp.where(si > 0, 4.0 * si / safe_tot, 0.0)
+        half = 0.5 * size
+        step = jnp.stack([right_u, up_v]).astype(jnp.float32) * half
+        ch = child[b + right_u + 2 * up_v]
+        factor = jnp.where(active, factor * f, factor)
+        origin = jnp.where(active, origin + step, origin)
+        xi = jnp.where(active, jnp.stack([xu, xv]), xi)
+        size = jnp.where(active, half, size)
+        active = active & (ch >= 0)
+        return jnp.where(active, ch, node), xi, origin, size, factor, active, jnp.any(active)
+
+    init = (root, u, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32),
+            jnp.ones(n, jnp.float32), jnp.ones(n, bool), jnp.bool_(True))
+    _, xi, origin, size, factor, _, _ = jax.lax.while_loop(lambda s: s[6], body, init)
+    top = jnp.nextafter(origin + size, 0.0)
+    return jnp.minimum(origin + size * xi, top), factor
+
+
+@jax.jit
+def sample(tree, leaf, u):
+    """Directions from the leaves' sampling D-trees: ``u [2, N]`` in [0,1)^2 -> ``(w[3,N], pdf[N])``."""
+    u = jnp.clip(u, 0.0, ONE_MINUS)
+    uv, p = square_sample(tree.sampling, tree.samp_root[leaf], u)
+    built = _is_built(tree, leaf)
+    uv = jnp.where(built[None, :], uv, u)
+    return from_square(uv), jnp.where(built, p, 1.0) * INV_FOUR_PI

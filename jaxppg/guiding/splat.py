@@ -1,0 +1,274 @@
+"""Recording (splatting) samples into the building D-trees, with the spatial and directional filters.
+
+A record (x, ω, value, weight) adds statistical weight ``weight`` to a leaf and energy
+``value · weight`` to a leaf quadrant of its building D-tree (``value`` is the reference's
+"irradiance", local radiance / p_final). Filters, each domain on its own:
+
+* ``nearest``: the leaf (quadrant) containing the point.
+* ``box``: a footprint the size of that leaf (quadrant), centred on the point, spread over
+  the leaves (quadrants) it overlaps in proportion to overlap volume (area) / footprint
+  volume (area). Spatially both weight and energy are spread; directionally the energy
+  (the weight belongs to the spatial leaf).
+* ``stochastic``: the point jittered uniformly inside the same footprint, then ``nearest``.
+  Its expected splat equals ``box`` exactly, borders included.
+
+Border rule (the same for ``box`` and ``stochastic``, so their expectations agree, and
+conserving weight and energy): the footprint is translated to lie inside the domain, the
+scene cube spatially and [0, 1] in u directionally (always possible, a leaf is never larger
+than the domain), and it wraps periodically in v (φ). The reference instead drops the part
+of a box footprint outside the cube or square, and clamps a jittered point into the cube.
+
+Cost with fixed shapes. ``nearest`` and ``stochastic`` are one or two fixed-shape descents
+(while loops over depth). ``box`` first descends to the deepest node that contains the
+whole footprint, then walks that subtree depth first, stacklessly (child pointers down,
+parent pointers up), as a ``lax.while_loop`` over the whole batch. Directionally one step
+enters a node (splatting at once into all its overlapped leaf quadrants) or leaves it, so a
+record takes 2 x (nodes overlapping its footprint) - 1 steps; spatially one step visits a
+node (splatting into it if it is an overlapped leaf) or climbs one level. The loop runs for
+the largest step count in the batch, each step O(N) work; a footprint overlaps at most the
+nodes of its tree, so the walk always ends. A spatial step that reaches a leaf runs the
+directional filter for the whole batch (masked), so ``box``/``box`` costs about the product.
+
+Records with a non-finite position, direction, value, weight or energy, a negative value or a
+negative weight change nothing and are counted as rejected. A weight of exactly 0 marks an
+unused lane (ignored, not counted). A value of 0 adds weight but no energy, as in the
+reference (the S-tree refinement counts samples, not energy).
+"""
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from ..errors import JaxppgError
+from .directions import ONE_MINUS, to_square
+from .sdtree import leaf_of, quadrant, to_cube
+
+FILTERS = ("nearest", "stochastic", "box")
+
+
+def _overlap(a0, a1, b0, b1):
+    return jnp.maximum(0.0, jnp.minimum(a1, b1) - jnp.maximum(a0, b0))
+
+
+def _dir_leaf(pool, root, uv):
+    """Leaf quadrant containing ``uv``: ``(node, quadrant, side of the quadrant)``."""
+    child = pool.child.reshape(-1)
+
+    def body(s):
+        node, q, uv, size, active, _ = s
+        qn, uvn = quadrant(uv)
+        ch = child[4 * node + qn]
+        q = jnp.where(active, qn, q)
+        size = jnp.where(active, 0.5 * size, size)
+        uv = jnp.where(active, uvn, uv)
+        go = active & (ch >= 0)
+        return jnp.where(go, ch, node), q, uv, size, go, jnp.any(go)
+
+    n = root.shape[0]
+    init = (root, jnp.zeros(n, jnp.int32), uv, jnp.ones(n, jnp.float32), jnp.ones(n, bool),
+            jnp.bool_(True))
+    node, q, _, size, _, _ = jax.lax.while_loop(lambda s: s[5], body, init)
+    return node, q, size
+
+
+def _add_quadrant(sums, node, q, energy, active):
+    """Scatter-add ``energy`` into ``sums[node, q]`` where ``active`` (others dropped)."""
+    node = jnp.where(active, node, sums.shape[0])
+    return sums.at[node, q].add(jnp.where(active, energy, 0.0), mode="drop")
+
+
+def _dir_footprint(uv, size):
+    """Lower corner of the directional footprint: kept inside in u, free (wrapping) in v."""
+    fu = jnp.clip(uv[0] - 0.5 * size, 0.0, 1.0 - size)
+    return jnp.stack([fu, uv[1] - 0.5 * size])
+
+
+def _dir_box(pool, root, uv, energy, active):
+    """Exact box filter in the square: stackless depth-first walk of the overlapped nodes."""
+    n = root.shape[0]
+    _, _, s = _dir_leaf(pool, root, uv)
+    f = _dir_footprint(uv, s)
+    inv_area = 1.0 / (s * s)
+    bits = jnp.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], jnp.float32)   # [2, 4]
+
+    # deepest node whose region contains the (non-wrapping) footprint
+    def cond0(st):
+        return jnp.any(st[3])
+
+    def body0(st):
+        node, lo, size, go = st
+        h = 0.5 * size
+        rel = jnp.where(uv - lo >= h, 1.0, 0.0)
+        q = (rel[0] + 2 * rel[1]).astype(jnp.int32)
+        qlo = lo + rel * h
+        inside = jnp.all((f >= qlo) & (f + s <= qlo + h), axis=0)
+        ch = pool.child[node, q]
+        go = go & inside & (ch >= 0)
+        return (jnp.where(go, ch, node), jnp.where(go, qlo, lo), jnp.where(go, h, size), go)
+
+    start, lo, size, _ = jax.lax.while_loop(
+        cond0, body0, (root, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32), active))
+
+    # One step per node entered or left. Entering a node splats into all its overlapped leaf
+    # quadrants at once; then the walk descends into the first overlapped child node at a
+    # slot >= `slot`, or leaves the node (to the parent, resuming after this node's slot).
+    # state: node, its lower corner and side, next slot to consider, entered?, done
+    def cond(st):
+        return jnp.any(~st[6])
+
+    def body(st):
+        sums, node, lo, size, slot, entered, done = st
+        h = 0.5 * size
+        clo = lo[:, None, :] + bits[:, :, None] * h                 # [2, 4, N]
+        ov_u = _overlap(f[0], f[0] + s, clo[0], clo[0] + h)
+        ov_v = (_overlap(f[1], f[1] + s, clo[1], clo[1] + h)
+                + _overlap(f[1] + 1.0, f[1] + 1.0 + s, clo[1], clo[1] + h)
+                + _overlap(f[1] - 1.0, f[1] - 1.0 + s, clo[1], clo[1] + h))
+        ov = ov_u * ov_v                                            # [4, N]
+        ch = pool.child[node].T                                     # [4, N]
+        emit = (~done & ~entered)[None, :] & (ov > 0) & (ch < 0)
+        tgt = jnp.where(emit, node[None, :], sums.shape[0])
+        sums = sums.at[tgt, jnp.arange(4)[:, None]].add(
+            jnp.where(emit, energy * ov * inv_area, 0.0), mode="drop")
+        cand = (ov > 0) & (ch >= 0) & (jnp.arange(4)[:, None] >= slot[None, :])
+        has = jnp.any(cand, axis=0) & ~done
+        j = jnp.argmax(cand, axis=0).astype(jnp.int32)
+        nxt = jnp.take_along_axis(ch, j[None, :], axis=0)[0]
+        leave = ~done & ~has
+        finish = leave & (node == start)
+        rise = leave & ~finish
+        up = pool.up[node]
+        pslot = up & 3
+        poff = jnp.stack([pslot & 1, pslot >> 1]).astype(jnp.float32) * size
+        jlo = lo + jnp.stack([j & 1, j >> 1]).astype(jnp.float32) * h
+        node_n = jnp.where(has, nxt, jnp.where(rise, up >> 2, node))
+        lo_n = jnp.where(has, jlo, jnp.where(rise, lo - poff, lo))
+        size_n = jnp.where(has, h, jnp.where(rise, 2.0 * size, size))
+        slot_n = jnp.where(has, 0, jnp.where(rise, pslot + 1, slot))
+        entered_n = jnp.where(has, False, entered | rise)
+        return sums, node_n, lo_n, size_n, slot_n, entered_n, done | finish
+
+    init = (pool.sums, start, lo, size, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool), ~active)
+    return pool._replace(sums=jax.lax.while_loop(cond, body, init)[0])
+
+
+def _dir_record(pool, root, uv, energy, active, directional_filter, key):
+    """Splat ``energy`` at square coordinates ``uv`` into the D-trees at ``root``."""
+    if directional_filter == "box":
+        return _dir_box(pool, root, uv, energy, active)
+    if directional_filter == "stochastic":
+        _, _, s = _dir_leaf(pool, root, uv)
+        f = _dir_footprint(uv, s)
+        j = f + s * jax.random.uniform(key, uv.shape, jnp.float32)
+        uv = jnp.stack([jnp.clip(j[0], 0.0, ONE_MINUS),
+                        jnp.clip(j[1] - jnp.floor(j[1]), 0.0, ONE_MINUS)])
+    node, q, _ = _dir_leaf(pool, root, uv)
+    return pool._replace(sums=_add_quadrant(pool.sums, node, q, energy, active))
+
+
+def _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key):
+    """Add weight to spatial ``leaf`` and splat energy into its building D-tree."""
+    s_cap = tree.s_child.shape[0]
+    bw = tree.build_weight.at[jnp.where(active, leaf, s_cap)].add(
+        jnp.where(active, weight, 0.0), mode="drop")
+    pool = _dir_record(tree.building, tree.build_root[leaf], uv, energy, active,
+                       directional_filter, key)
+    return tree._replace(build_weight=bw, building=pool)
+
+
+def _leaf_extent(tree, leaf):
+    return tree.s_hi[:, leaf] - tree.s_lo[:, leaf]
+
+
+def _spatial_footprint(p, ext):
+    """Lower corner of the spatial footprint, translated to lie inside the unit cube."""
+    return jnp.clip(p - 0.5 * ext, 0.0, 1.0 - ext)
+
+
+def _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key):
+    """Exact box filter over the S-tree leaves: stackless depth-first walk, nested D-tree splats."""
+    n = p.shape[1]
+    ext = _leaf_extent(tree, leaf_of(tree, p))
+    f0 = _spatial_footprint(p, ext)
+    f1 = f0 + ext
+    inv_vol = 1.0 / (ext[0] * ext[1] * ext[2])
+
+    def body0(st):                     # descending lanes are at depth i: scalar axis
+        node, go, i, _ = st
+        ch = tree.s_child[node]
+        axis = i % 3
+        mid = 0.5 * (tree.s_lo[axis, node] + tree.s_hi[axis, node])
+        c = ch + (p[axis] >= mid)
+        inside = jnp.all((f0 >= tree.s_lo[:, c]) & (f1 <= tree.s_hi[:, c]), axis=0)
+        go = go & (ch >= 0) & inside
+        return jnp.where(go, c, node), go, i + 1, jnp.any(go)
+
+    start = jax.lax.while_loop(lambda st: st[3], body0,
+                               (jnp.zeros(n, jnp.int32), active, jnp.int32(0), jnp.bool_(True)))[0]
+
+    def cond(st):
+        return jnp.any(~st[3])
+
+    def body(st):
+        t, node, climb, done, it = st
+        lo, hi = t.s_lo[:, node], t.s_hi[:, node]
+        ov = jnp.prod(_overlap(f0, f1, lo, hi), axis=0)
+        ch = t.s_child[node]
+        visit = ~done & ~climb
+        descend = visit & (ov > 0) & (ch >= 0)
+        emit = visit & (ov > 0) & (ch < 0)
+        frac = ov * inv_vol
+        t = _leaf_record(t, node, uv, energy * frac, weight * frac, emit, directional_filter,
+                         jax.random.fold_in(key, it))
+        # after visiting `node` without descending (or on climbing into it): its sibling, or up
+        leave = (visit & ~descend) | (~done & climb)
+        at_start = node == start
+        first = (node & 1) == 1
+        to_sibling = leave & ~at_start & first
+        to_parent = leave & ~at_start & ~first
+        # climbing: `node` is finished; a climb step moves to the parent and marks it finished
+        nxt = jnp.where(descend, ch, jnp.where(to_sibling, node + 1,
+                                               jnp.where(to_parent, t.s_parent[node], node)))
+        climb = jnp.where(descend | to_sibling, False, jnp.where(to_parent, True, climb))
+        done = done | (leave & at_start)
+        return t, nxt, climb, done, it + 1
+
+    init = (tree, start, jnp.zeros(n, bool), ~active, jnp.int32(0))
+    return jax.lax.while_loop(cond, body, init)[0]
+
+
+@partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
+def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter):
+    energy = value * weight
+    finite = (jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(w), axis=0)
+              & jnp.isfinite(value) & jnp.isfinite(weight) & jnp.isfinite(energy))
+    valid = finite & (weight > 0) & (value >= 0)
+    rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
+    energy = jnp.where(valid, energy, 0.0)
+    weight = jnp.where(valid, weight, 0.0)
+    p = to_cube(tree, jnp.where(valid[None, :], x, 0.0))
+    uv = to_square(jnp.where(valid[None, :], w, 0.0))
+    k_s, k_d = jax.random.split(key)
+    if spatial_filter == "box":
+        tree = _spatial_box(tree, p, uv, energy, weight, valid, directional_filter, k_d)
+    else:
+        if spatial_filter == "stochastic":
+            ext = _leaf_extent(tree, leaf_of(tree, p))
+            j = _spatial_footprint(p, ext) + ext * jax.random.uniform(k_s, p.shape, jnp.float32)
+            p = jnp.clip(j, 0.0, ONE_MINUS)
+        tree = _leaf_record(tree, leaf_of(tree, p), uv, energy, weight, valid,
+                            directional_filter, k_d)
+    return tree, rejected
+
+
+def record(tree, x, w, value, weight, key, spatial_filter="nearest", directional_filter="nearest"):
+    """Splat records into the building trees: ``(tree, rejected)`` (jitted; filters are static).
+
+    ``x [3, N]`` world positions, ``w [3, N]`` unit world directions, ``value [N]`` the
+    irradiance estimate (local radiance / p_final), ``weight [N]`` the statistical weight
+    (0 for unused lanes). Energy ``value · weight`` goes to the D-tree, ``weight`` to the leaf.
+    """
+    for name, f in (("spatial_filter", spatial_filter), ("directional_filter", directional_filter)):
+        if f not in FILTERS:
+            raise JaxppgError(f"{name} must be one of {', '.join(FILTERS)}, got {f!r}")
+    return _record(tree, x, w, value, weight, key, spatial_filter, directional_filter)

@@ -1,0 +1,362 @@
+"""The BSDFs of the Mitsuba 3 subset: host-side construction and a branch-free device table.
+
+Kinds: ``diffuse``, ``conductor`` (smooth), ``roughconductor`` (GGX), ``dielectric`` (smooth),
+``roughdielectric`` (GGX); ``twosided`` is a flag on its nested material. Parameter names and
+defaults are Mitsuba 3's. Device functions work in the local shading frame (z = normal),
+``wi`` towards the previous vertex, ``wo`` the queried/sampled direction, and return
+``f(wi, wo) |cos θo|`` like Mitsuba's ``BSDF::eval`` in radiance mode.
+"""
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxppg.render import fresnel, microfacet, warp
+from jaxppg.vecmath import dot
+
+DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC = range(5)
+KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "roughconductor": ROUGHCONDUCTOR,
+         "dielectric": DIELECTRIC, "roughdielectric": ROUGHDIELECTRIC}
+
+# Mitsuba 3's named indices of refraction (include/mitsuba/render/ior.h).
+IOR_TABLE = {
+    "vacuum": 1.0, "helium": 1.000036, "hydrogen": 1.000132, "air": 1.000277,
+    "carbon dioxide": 1.00045, "water": 1.3330, "acetone": 1.36, "ethanol": 1.361,
+    "carbon tetrachloride": 1.461, "glycerol": 1.4729, "benzene": 1.501,
+    "silicone oil": 1.52045, "bromine": 1.661, "water ice": 1.31, "fused quartz": 1.458,
+    "pyrex": 1.470, "acrylic glass": 1.49, "polypropylene": 1.49, "bk7": 1.5046,
+    "sodium chloride": 1.544, "amber": 1.55, "pet": 1.5750, "diamond": 2.419,
+}
+
+_ALLOWED = {
+    "diffuse": {"reflectance"},
+    "conductor": {"material", "eta", "k", "specular_reflectance"},
+    "roughconductor": {"material", "eta", "k", "specular_reflectance", "distribution",
+                       "alpha", "alpha_u", "alpha_v", "sample_visible"},
+    "dielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
+    "roughdielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance",
+                        "distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"},
+    "twosided": set(),
+}
+
+
+@dataclass(frozen=True)
+class Material:
+    """One BSDF with Mitsuba 3's defaults resolved (host side, plain Python values).
+
+    ``reflectance`` is the diffuse albedo or the ``specular_reflectance`` factor; ``eta`` the
+    relative IOR int/ext of a dielectric; ``cond_eta``/``cond_k`` the conductor's complex
+    IOR (Mitsuba's ``material="none"`` is eta = 0, k = 1, i.e. Fresnel = 1); ``alpha`` GGX.
+    """
+    kind: str
+    reflectance: tuple = (0.5, 0.5, 0.5)
+    transmittance: tuple = (1.0, 1.0, 1.0)
+    alpha: float = 0.0
+    eta: float = 1.0
+    cond_eta: tuple = (0.0, 0.0, 0.0)
+    cond_k: tuple = (1.0, 1.0, 1.0)
+    twosided: bool = False
+
+
+def _rgb(type_name, name, value):
+    """A Mitsuba spectrum parameter: an (r, g, b) tuple or a float meaning grey."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, tuple, list)):
+        raise ValueError(f"{type_name}: parameter '{name}' must be an rgb or float value, "
+                         f"got {value!r}")
+    if isinstance(value, (tuple, list)):
+        if len(value) != 3:
+            raise ValueError(f"{type_name}: parameter '{name}' must have 3 components")
+        rgb = tuple(float(c) for c in value)
+    else:
+        rgb = (float(value),) * 3
+    if not all(np.isfinite(rgb)):
+        raise ValueError(f"{type_name}: parameter '{name}' must be finite, got {value!r}")
+    return rgb
+
+
+def _float(type_name, name, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ValueError(f"{type_name}: parameter '{name}' must be a finite float, got {value!r}")
+    return float(value)
+
+
+def _ior(type_name, name, value):
+    """A float IOR or one of Mitsuba 3's named IORs."""
+    if isinstance(value, str):
+        key = value.lower()
+        if key not in IOR_TABLE:
+            raise ValueError(f"{type_name}: parameter '{name}': unknown IOR name {value!r}; "
+                             f"valid names: {', '.join(IOR_TABLE)}")
+        return IOR_TABLE[key]
+    ior = _float(type_name, name, value)
+    if ior <= 0:
+        raise ValueError(f"{type_name}: parameter '{name}' must be positive, got {ior}")
+    return ior
+
+
+def _alpha(type_name, props):
+    """Isotropic GGX roughness (Mitsuba default 0.1); anisotropy is not supported."""
+    if "distribution" not in props:
+        raise ValueError(f"{type_name}: parameter 'distribution' is not given, and Mitsuba's "
+                         "default (beckmann) is not supported; set distribution=\"ggx\"")
+    dist = props["distribution"]
+    if not isinstance(dist, str) or dist.lower() != "ggx":
+        raise ValueError(f"{type_name}: parameter 'distribution'={dist!r} is not supported; "
+                         "set distribution=\"ggx\"")
+    if "sample_visible" in props and not isinstance(props["sample_visible"], bool):
+        raise ValueError(f"{type_name}: parameter 'sample_visible' must be a bool")
+    if "alpha_u" in props or "alpha_v" in props:
+        if "alpha" in props:
+            raise ValueError(f"{type_name}: parameter 'alpha' given together with alpha_u/alpha_v")
+        if "alpha_u" not in props or "alpha_v" not in props:
+            raise ValueError(f"{type_name}: parameters 'alpha_u' and 'alpha_v' must both be given")
+        au = _float(type_name, "alpha_u", props["alpha_u"])
+        av = _float(type_name, "alpha_v", props["alpha_v"])
+        if au != av:
+            raise ValueError(f"{type_name}: anisotropic roughness (parameters 'alpha_u'={au} != "
+                             f"'alpha_v'={av}) is not supported")
+        alpha = au
+    else:
+        alpha = _float(type_name, "alpha", props.get("alpha", 0.1))
+    if alpha <= 0:
+        raise ValueError(f"{type_name}: parameter 'alpha' must be positive, got {alpha}")
+    return alpha
+
+
+def _conductor_ior(type_name, props):
+    """(eta, k) of a conductor: ``material="none"`` → (0, 1); explicit eta/k (defaults 0, 1)."""
+    material = props.get("material", "none")
+    if not isinstance(material, str):
+        raise ValueError(f"{type_name}: parameter 'material' must be a string")
+    if material.lower() != "none":
+        if "eta" in props or "k" in props:
+            raise ValueError(f"{type_name}: give either parameter 'material' or eta/k, not both")
+        raise ValueError(f"{type_name}: parameter 'material'={material!r} (tabulated spectral "
+                         "data) is not supported; give 'eta' and 'k' as rgb values instead")
+    return (_rgb(type_name, "eta", props.get("eta", 0.0)),
+            _rgb(type_name, "k", props.get("k", 1.0)))
+
+
+def make_material(type_name: str, props: dict, nested: list) -> Material:
+    """A :class:`Material` from a Mitsuba 3 ``<bsdf type=...>`` with parsed ``props``.
+
+    Raises ``ValueError`` naming the parameter (and the BSDF type) for anything outside the
+    supported subset; the scene loader adds the file, line and element. GGX only (Mitsuba's
+    default beckmann is refused), isotropic; ``sample_visible`` is accepted but visible
+    normals are always sampled (same image, less noise); named conductors ("Au", ...) are
+    refused in favour of explicit rgb ``eta``/``k``; ``twosided`` takes one non-transmissive
+    BSDF and returns it with ``twosided=True``.
+    """
+    if type_name not in _ALLOWED:
+        raise ValueError(f"unsupported BSDF type '{type_name}' "
+                         f"(supported: {', '.join(_ALLOWED)})")
+    for name in props:
+        if name not in _ALLOWED[type_name]:
+            raise ValueError(f"{type_name}: unsupported parameter '{name}'")
+    if type_name == "twosided":
+        if len(nested) != 1:
+            raise ValueError(f"twosided: needs exactly one nested BSDF, got {len(nested)}")
+        inner = nested[0]
+        if inner.kind in ("dielectric", "roughdielectric"):
+            raise ValueError(f"twosided: the nested BSDF '{inner.kind}' transmits; "
+                             "only non-transmissive BSDFs can be nested")
+        if inner.twosided:
+            raise ValueError("twosided: the nested BSDF is already twosided")
+        return replace(inner, twosided=True)
+    if nested:
+        raise ValueError(f"{type_name}: does not take a nested BSDF")
+
+    if type_name == "diffuse":
+        return Material("diffuse", reflectance=_rgb(type_name, "reflectance",
+                                                    props.get("reflectance", 0.5)))
+    spec_r = _rgb(type_name, "specular_reflectance", props.get("specular_reflectance", 1.0))
+    if type_name in ("conductor", "roughconductor"):
+        eta, k = _conductor_ior(type_name, props)
+        alpha = _alpha(type_name, props) if type_name == "roughconductor" else 0.0
+        return Material(type_name, reflectance=spec_r, alpha=alpha, cond_eta=eta, cond_k=k)
+    int_ior = _ior(type_name, "int_ior", props.get("int_ior", "bk7"))
+    ext_ior = _ior(type_name, "ext_ior", props.get("ext_ior", "air"))
+    if int_ior == ext_ior:
+        raise ValueError(f"{type_name}: parameters 'int_ior' and 'ext_ior' must differ")
+    spec_t = _rgb(type_name, "specular_transmittance", props.get("specular_transmittance", 1.0))
+    alpha = _alpha(type_name, props) if type_name == "roughdielectric" else 0.0
+    return Material(type_name, reflectance=spec_r, transmittance=spec_t, alpha=alpha,
+                    eta=int_ior / ext_ior)
+
+
+class Materials(NamedTuple):
+    """The material table on the device, indexed by material id (RGB rows are ``[3, M]``)."""
+    kind: object          # int32 [M]
+    twosided: object      # bool [M]
+    alpha: object         # float32 [M], GGX roughness (0 for smooth kinds)
+    eta: object           # float32 [M], dielectric int_ior / ext_ior (1 otherwise)
+    reflectance: object   # float32 [3, M], diffuse albedo or specular_reflectance
+    transmittance: object  # float32 [3, M], specular_transmittance
+    cond_eta: object      # float32 [3, M]
+    cond_k: object        # float32 [3, M]
+
+
+def pack_materials(materials) -> Materials:
+    """Stack host materials into a :class:`Materials` table of jax arrays."""
+    if not materials:
+        raise ValueError("the scene has no materials")
+
+    def col(attr):
+        return jnp.asarray(np.array([getattr(m, attr) for m in materials], np.float32).T)
+
+    return Materials(
+        kind=jnp.asarray(np.array([KINDS[m.kind] for m in materials], np.int32)),
+        twosided=jnp.asarray(np.array([m.twosided for m in materials], bool)),
+        alpha=jnp.asarray(np.array([m.alpha for m in materials], np.float32)),
+        eta=jnp.asarray(np.array([m.eta for m in materials], np.float32)),
+        reflectance=col("reflectance"), transmittance=col("transmittance"),
+        cond_eta=col("cond_eta"), cond_k=col("cond_k"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Device side
+
+
+class BSDFSample(NamedTuple):
+    """A sampled direction: ``weight = f |cos θo| / pdf``; for a delta lobe ``pdf`` is the
+    discrete lobe probability and ``weight`` the lobe's throughput; 0 and 0 when invalid."""
+    wo: object      # [3, N]
+    weight: object  # [3, N]
+    pdf: object     # [N]
+    delta: object   # bool [N]
+
+
+def _gather(mats, mid):
+    mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
+    return Materials(*(a[..., mid] for a in mats))
+
+
+def _front(g, wi, *ws):
+    """Unstack ``[3, N]`` vectors into component tuples, applying Mitsuba's twosided: where
+    the material is two-sided and wi_z < 0, mirror all z's.
+
+    Returns the sign used (to map a sampled direction back) and the tuples."""
+    s = jnp.where(g.twosided & (wi[2] < 0.0), -1.0, 1.0)
+    return (s,) + tuple((w[0], w[1], w[2] * s) for w in (wi,) + ws)
+
+
+def _sign(x):
+    """+1 for x ≥ 0, −1 otherwise (Mitsuba's mulsign)."""
+    return jnp.where(x < 0.0, -1.0, 1.0)
+
+
+def eval_pdf(mats, mid, wi, wo):
+    """``(f(wi, wo) |cos θo| [3, N], pdf [N])``: both lobe quantities from one half-vector.
+
+    Diffuse: f cos = ρ cos θo / π, pdf = cos θo / π. GGX with the generalised half-vector
+    m = ±normalize(wi + η wo) (η = 1 for reflection, the IOR ratio across the interface for
+    transmission), G = G1(wi) G1(wo):
+    reflection     f cos = F D G / (4 |cos θi|),
+    transmission   f cos = (1 − F) D G |wi·m| |wo·m| / (|cos θi| (wi·m + η wo·m)²), which
+                   includes Mitsuba's radiance scaling 1/η²;
+    pdf = D_wi(m) |dm/dwo| · P(lobe), D_wi = G1(wi) |wi·m| D / |cos θi|,
+    |dm/dwo| = 1 / (4 |wo·m|) or η² |wo·m| / (wi·m + η wo·m)², P(lobe) = F or 1 − F for the
+    rough dielectric (1 for the conductor, whose F is the conductor Fresnel, per channel).
+    Delta lobes give 0 and 0; non-dielectrics are one-sided (0 unless cos θi, cos θo > 0).
+    """
+    g = _gather(mats, mid)
+    _, wi, wo = _front(g, wi, wo)
+    cos_i, cos_o = wi[2], wo[2]
+    is_diff, is_rc = (g.kind == DIFFUSE), (g.kind == ROUGHCONDUCTOR)
+    is_rd = g.kind == ROUGHDIELECTRIC
+    alpha = jnp.where(is_rc | is_rd, g.alpha, 1.0)
+    reflect = cos_i * cos_o > 0.0
+    eta = jnp.where(reflect, 1.0, jnp.where(cos_i > 0.0, g.eta, 1.0 / g.eta))
+    m = microfacet.unit(*(a + b * eta for a, b in zip(wi, wo)))
+    m = tuple(c * _sign(m[2]) for c in m)
+    dot_i, dot_o = dot(wi, m), dot(wo, m)
+    d = microfacet.ggx_d(m, alpha)
+    g1_i = microfacet.smith_g1(wi, m, alpha)
+    dg = d * g1_i * microfacet.smith_g1(wo, m, alpha)
+    f_d = fresnel.dielectric(dot_i, g.eta)[0]
+    abs_ci = jnp.maximum(jnp.abs(cos_i), 1e-30)
+    denom2 = jnp.maximum(jnp.square(dot_i + eta * dot_o), 1e-30)
+    abs_o = jnp.abs(dot_o)
+
+    lobe_p = jnp.where(is_rd, jnp.where(reflect, f_d, 1.0 - f_d), 1.0)
+    micro_f = jnp.where(reflect, dg / (4.0 * abs_ci),
+                        (1.0 - f_d) * dg * jnp.abs(dot_i) * abs_o / (abs_ci * denom2))
+    micro_f = micro_f * jnp.where(is_rd & reflect, f_d, 1.0)
+    # D_wi(m) |dm/dwo|; for reflection |wi·m| / (4 |wo·m|) = 1/4 exactly (robust at grazing)
+    jac = jnp.where(reflect, 0.25, jnp.abs(dot_i) * eta * eta * abs_o / denom2)
+    micro_pdf = d * g1_i / abs_ci * jac * lobe_p
+
+    front = (cos_i > 0.0) & (cos_o > 0.0)
+    valid = jnp.where(is_rd, (cos_i != 0.0) & (dot_o * cos_o > 0.0),
+                      front & (is_diff | (is_rc & (dot_o > 0.0))))
+    cos_pi = cos_o * warp.INV_PI
+    value = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_f), 0.0)
+    tint = jnp.where(is_rd & ~reflect, g.transmittance, g.reflectance)
+    tint = tint * jnp.where(is_rc, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
+    return value * tint, jnp.where(valid, jnp.where(is_diff, cos_pi, micro_pdf), 0.0)
+
+
+def evaluate(mats, mid, wi, wo):
+    """f(wi, wo) |cos θo| ``[3, N]`` (0 for delta lobes); see :func:`eval_pdf`."""
+    return eval_pdf(mats, mid, wi, wo)[0]
+
+
+def pdf(mats, mid, wi, wo):
+    """Solid-angle density ``[N]`` of :func:`sample`'s non-delta directions (:func:`eval_pdf`)."""
+    return eval_pdf(mats, mid, wi, wo)[1]
+
+
+def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
+    """Importance-sample ``wo`` for ``wi``: ``u_lobe`` ``[N]`` picks the lobe, ``u_dir`` ``[2, N]``.
+
+    Diffuse: cosine hemisphere. GGX: a visible normal m of ±wi (the side of wi), then
+    reflection or refraction about m; the rough dielectric reflects with probability F(wi·m).
+    Smooth kinds use m = n. Weights: diffuse ρ; conductor F_c ρ_s G1(wo); dielectric
+    ρ_s G1(wo) (reflection) or τ_s G1(wo) / η² (transmission), G1 = 1 for smooth kinds.
+    """
+    g = _gather(mats, mid)
+    s, wi = _front(g, wi)
+    cos_i = wi[2]
+    kind = g.kind
+    is_diff, is_rc, is_rd = (kind == DIFFUSE), (kind == ROUGHCONDUCTOR), (kind == ROUGHDIELECTRIC)
+    is_cond = is_rc | (kind == CONDUCTOR)
+    is_diel = is_rd | (kind == DIELECTRIC)
+    rough = is_rc | is_rd
+    alpha = jnp.where(rough, g.alpha, 1.0)
+
+    wi_up = tuple(c * _sign(cos_i) for c in wi)
+    m = microfacet.sample_visible(wi_up, alpha, u_dir)
+    m = (jnp.where(rough, m[0], 0.0), jnp.where(rough, m[1], 0.0), jnp.where(rough, m[2], 1.0))
+    dot_i = dot(wi, m)
+    f_d, cos_t, eta_it, eta_ti = fresnel.dielectric(dot_i, g.eta)
+    sel_r = ~is_diel | (u_lobe <= f_d)
+    wo_diffuse = warp.cosine_hemisphere(u_dir)
+    wo = tuple(jnp.where(is_diff, cd, jnp.where(sel_r, 2.0 * dot_i * mc - ic,
+                                                mc * (dot_i * eta_ti + cos_t) - ic * eta_ti))
+               for cd, mc, ic in zip(wo_diffuse, m, wi))
+    cos_o, dot_o = wo[2], dot(wo, m)
+
+    g1_o = jnp.where(rough, microfacet.smith_g1(wo, m, alpha), 1.0)
+    tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
+    tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
+    weight = tint * g1_o
+
+    lobe_p = jnp.where(is_diel, jnp.where(sel_r, f_d, 1.0 - f_d), 1.0)
+    # |dm/dwo| (wo is built from m here, so wo·m is as accurate as wi·m)
+    jac = jnp.where(sel_r, 1.0 / jnp.maximum(4.0 * jnp.abs(dot_o), 1e-30),
+                    eta_it * eta_it * jnp.abs(dot_o)
+                    / jnp.maximum(jnp.square(dot_i + eta_it * dot_o), 1e-30))
+    p = jnp.where(rough, microfacet.visible_pdf(wi_up, m, alpha) * jac * lobe_p, lobe_p)
+    p = jnp.where(is_diff, cos_o * warp.INV_PI, p)
+
+    valid = jnp.where(is_diel, cos_i != 0.0, (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
+    valid = valid & (p > 0.0) & (g1_o > 0.0)
+    return BSDFSample(jnp.stack([wo[0], wo[1], wo[2] * s]), jnp.where(valid, weight, 0.0),
+                      jnp.where(valid, p, 0.0), (kind == CONDUCTOR) | (kind == DIELECTRIC))
+
+
+def is_smooth(mats, mid):
+    """``bool [N]``: the material has a non-delta lobe (diffuse or GGX), so guiding applies."""
+    kind = _gather(mats, mid).kind
+    return (kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)

@@ -1,0 +1,115 @@
+"""Rendering a scene with the path tracer: launches of m samples per pixel, timing, stats.
+
+Each launch traces m·P paths (P pixels, m the largest divisor of the spp budget with
+m·P ≤ `MAX_PATHS_PER_LAUNCH`) in one compiled call, so the program is compiled once per
+scene and configuration; compile time is measured apart from render time.
+"""
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import JaxppgError
+from . import film as film_ops
+from .camera import generate_rays
+from .path import PathSettings, trace
+from .progress import Progress
+
+MAX_PATHS_PER_LAUNCH = 1 << 18
+NEE_MODES = ("never", "always", "kickstart")
+
+
+def samples_per_launch(num_pixels: int, spp: int | None) -> int:
+    """Largest m dividing ``spp`` (any power of two for a time budget) with m·P ≤ the cap."""
+    cap = max(1, MAX_PATHS_PER_LAUNCH // num_pixels)
+    if spp is None:
+        return 1 << (cap.bit_length() - 1)
+    return max(m for m in range(1, min(cap, spp) + 1) if spp % m == 0)
+
+
+def path_settings(scene, nee: str) -> PathSettings:
+    """The path integrator's settings from the scene's `<integrator>` and the NEE mode."""
+    if nee not in ("never", "always"):
+        raise JaxppgError(f"--nee {nee}: the path integrator takes 'never' or 'always' "
+                          "('kickstart' belongs to the guided integrator)")
+    params = scene.description.integrator.params
+
+    def get(names, default):
+        return next((params[n] for n in names if n in params), default)
+
+    # `path` spells them max_depth / rr_depth, the reference's `guided_path` maxDepth / rrDepth
+    return PathSettings(max_depth=int(get(("max_depth", "maxDepth"), -1)),
+                        rr_depth=int(get(("rr_depth", "rrDepth"), 5)),
+                        hide_emitters=bool(get(("hide_emitters",), False)),
+                        nee=nee == "always")
+
+
+def _launch(arrays, settings, width, height, m, film, key):
+    num_pixels = width * height
+    pixel = jnp.arange(m * num_pixels, dtype=jnp.int32) % num_pixels
+    k_jitter, k_trace = jax.random.split(key)
+    origin, direction = generate_rays(arrays.camera, width, height, pixel,
+                                      jax.random.uniform(k_jitter, (2, m * num_pixels)))
+    radiance, rays, _ = trace(arrays, settings, k_trace, origin, direction)
+    return film_ops.accumulate(film, radiance), rays
+
+
+_launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4))
+
+
+def device_name() -> str:
+    dev = jax.devices()[0]
+    return f"{dev.platform}:{dev.device_kind}"
+
+
+def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=None):
+    """Render with the ``path`` integrator. Returns ``(image [H, W, 3] float32, stats)``.
+
+    Exactly one of ``spp`` (samples per pixel) and ``seconds`` (a time budget) is used;
+    with neither, the scene's sampler ``sample_count``.
+    """
+    settings = path_settings(scene, nee)
+    if seconds is None and spp is None:
+        spp = scene.description.spp
+    if spp is not None and spp < 1:
+        raise JaxppgError(f"--spp {spp}: must be at least 1")
+    if seconds is not None and not seconds > 0:
+        raise JaxppgError(f"--time {seconds}: must be a positive number of seconds")
+    width, height = scene.width, scene.height
+    m = samples_per_launch(width * height, None if seconds is not None else spp)
+    film = film_ops.empty_film(width * height)
+    root = jax.random.key(seed)
+
+    t0 = time.perf_counter()
+    compiled = _launch_jit.lower(scene.arrays, settings, width, height, m, film, root).compile()
+    compile_seconds = time.perf_counter() - t0
+
+    bar = progress if progress is not None else Progress(spp, seconds)
+    t0 = time.perf_counter()
+    launches, rays = 0, []
+    while True:
+        if seconds is None and launches * m >= spp:
+            break
+        if seconds is not None and launches > 0 and time.perf_counter() - t0 >= seconds:
+            break
+        film, launch_rays = compiled(scene.arrays, film, jax.random.fold_in(root, launches))
+        rays.append(launch_rays)
+        launches += 1
+        if bar.enabled or seconds is not None:
+            film.samples.block_until_ready()
+        bar.update(launches * m)
+    image = np.asarray(film_ops.to_image(film_ops.mean(film), width, height))
+    render_seconds = time.perf_counter() - t0
+    bar.close()
+    done_spp = launches * m
+    stats = {
+        "scene": scene.description.path, "integrator": "path", "spp": done_spp,
+        "width": width, "height": height, "compile_seconds": compile_seconds,
+        "render_seconds": render_seconds,
+        "paths_per_second": done_spp * width * height / max(render_seconds, 1e-9),
+        "device": device_name(), "nee": nee, "seed": seed,
+        "max_depth": settings.max_depth, "rr_depth": settings.rr_depth,
+        "rays": int(sum(int(r) for r in rays)), "triangles": scene.num_triangles, "rejected_samples": int(film.rejected),
+    }
+    return image, stats, film

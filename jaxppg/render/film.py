@@ -1,0 +1,51 @@
+"""Per-pixel accumulation of path samples: sums and sums of squares (box pixel filter).
+
+With n samples x_j in a pixel, the pixel estimate is Σx_j / n and the per-sample variance is
+(Σx_j² - (Σx_j)² / n) / (n - 1); the guided integrator combines iterations with it.
+Non-finite samples are replaced by 0 and counted, so no NaN or Inf reaches an image.
+"""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .. import vecmath
+
+
+class Film(NamedTuple):
+    sum: jnp.ndarray        # [3, P] Σ x per pixel and channel
+    sum_sq: jnp.ndarray     # [3, P] Σ x² per pixel and channel
+    samples: jnp.ndarray    # [] samples per pixel so far (int32)
+    rejected: jnp.ndarray   # [] non-finite samples replaced by 0 (int32)
+
+
+def empty_film(num_pixels: int) -> Film:
+    zeros = jnp.zeros((3, num_pixels), jnp.float32)
+    return Film(sum=zeros, sum_sq=zeros, samples=jnp.asarray(0, jnp.int32),
+                rejected=jnp.asarray(0, jnp.int32))
+
+
+def accumulate(film: Film, values) -> Film:
+    """Add ``values[3, m·P]``: m samples for each of the P pixels (sample i belongs to pixel i mod P)."""
+    num_pixels = film.sum.shape[1]
+    finite = jnp.isfinite(vecmath.max3(values)) & jnp.isfinite(vecmath.mean3(values))
+    values = jnp.where(finite, values, 0.0).reshape(3, -1, num_pixels)
+    return Film(sum=film.sum + values.sum(axis=1), sum_sq=film.sum_sq + (values * values).sum(axis=1),
+                samples=film.samples + values.shape[1],
+                rejected=film.rejected + jnp.sum(~finite).astype(jnp.int32))
+
+
+def mean(film: Film):
+    """Pixel estimates ``[3, P]``."""
+    return film.sum / jnp.maximum(film.samples, 1)
+
+
+def sample_variance(film: Film):
+    """Unbiased per-sample variance ``[3, P]`` of each pixel's samples (0 with < 2 samples)."""
+    n = film.samples.astype(jnp.float32)
+    var = (film.sum_sq - film.sum * film.sum / jnp.maximum(n, 1.0)) / jnp.maximum(n - 1.0, 1.0)
+    return jnp.where(n > 1, jnp.maximum(var, 0.0), 0.0)
+
+
+def to_image(pixels, width: int, height: int):
+    """``[3, P]`` → ``[H, W, 3]``."""
+    return pixels.reshape(3, height, width).transpose(1, 2, 0)

@@ -1,0 +1,43 @@
+"""Surface interactions: what the path tracer knows about a ray's hit point."""
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from .. import vecmath
+
+
+class Surface(NamedTuple):
+    p: jnp.ndarray        # [3, N] hit position
+    ng: jnp.ndarray       # [3, N] unit geometric normal (p0, p1, p2 counter-clockwise)
+    ns: jnp.ndarray       # [3, N] unit shading normal (barycentric blend of vertex normals)
+    prim: jnp.ndarray     # [N] triangle index (clamped to 0 on a miss; use `valid`)
+    valid: jnp.ndarray    # [N] bool: the ray hit something
+
+
+def surface_at(tris, hit) -> Surface:
+    """Interpolate the hit of ``accel.intersect`` on triangles ``tris`` (a ``Triangles``).
+
+    p = p0 + b1 e1 + b2 e2 (from barycentrics, more accurate than o + t d);
+    ns = normalize((1 - b1 - b2) n0 + b1 n1 + b2 n2).
+    """
+    valid = hit.prim >= 0
+    prim = jnp.where(valid, hit.prim, 0)
+    b1, b2 = hit.b1, hit.b2
+    b0 = 1.0 - b1 - b2
+    p0, e1, e2 = tris.p0[:, prim], tris.e1[:, prim], tris.e2[:, prim]
+    p = p0 + b1 * e1 + b2 * e2
+    ng = tris.ng[:, prim]
+    ns = vecmath.normalize(b0 * tris.n0[:, prim] + b1 * tris.n1[:, prim] + b2 * tris.n2[:, prim])
+    ns = jnp.where(vecmath.dot(ns, ns) > 0, ns, ng)
+    return Surface(p=p, ng=ng, ns=ns, prim=prim, valid=valid)
+
+
+def spawn(p, ng, direction):
+    """Ray origin for leaving ``p`` along ``direction``: p pushed off the surface along ±ng.
+
+    The offset (1 + max|p_i|)·2⁻¹⁶ stays well above the float32 error of p while being
+    invisible at the scale of the bundled scenes.
+    """
+    scale = (1.0 + vecmath.max3(jnp.abs(p))) * (2.0 ** -16)
+    side = jnp.where(vecmath.dot(ng, direction) >= 0, 1.0, -1.0)
+    return p + (side * scale) * ng

@@ -1,0 +1,86 @@
+"""The scene on the device: triangles in BVH order, materials, emitters and the camera.
+
+`build_scene` turns the host-side `SceneDescription` of `jaxppg.scene` into a `Scene`:
+a pytree of device arrays (`Scene.arrays`, passed into jitted code) plus the static settings
+(image size, sample count, integrator parameters) that shape the compiled program.
+"""
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import accel
+from . import bsdf, camera, lights
+
+
+class Triangles(NamedTuple):
+    p0: jnp.ndarray        # [3, T] first vertex
+    e1: jnp.ndarray        # [3, T] p1 - p0
+    e2: jnp.ndarray        # [3, T] p2 - p0
+    ng: jnp.ndarray        # [3, T] unit geometric normal, e1 × e2 / |e1 × e2|
+    n0: jnp.ndarray        # [3, T] shading normals at the vertices
+    n1: jnp.ndarray
+    n2: jnp.ndarray
+    material: jnp.ndarray  # [T] int32 index into the material table
+    radiance: jnp.ndarray  # [3, T] area emission (zeros for non-emissive triangles)
+
+
+class SceneArrays(NamedTuple):
+    accel: object
+    tris: Triangles
+    materials: object
+    lights: lights.Lights
+    camera: camera.Camera
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A loaded scene: device arrays plus the settings that the compiled renderer depends on."""
+    description: object
+    arrays: SceneArrays
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+
+    @property
+    def width(self):
+        return self.description.camera.width
+
+    @property
+    def height(self):
+        return self.description.camera.height
+
+    @property
+    def num_triangles(self):
+        return int(self.arrays.tris.material.shape[0])
+
+
+def _soa(a):
+    return jnp.asarray(np.ascontiguousarray(np.asarray(a, np.float32).T))
+
+
+def build_scene(description) -> Scene:
+    """Build the BVH and the device arrays for a `SceneDescription`."""
+    d = description
+    bvh, order = accel.build_bvh(d.p0, d.p1, d.p2)
+    p0, p1, p2 = (np.asarray(v, np.float64)[order] for v in (d.p0, d.p1, d.p2))
+    e1, e2 = p1 - p0, p2 - p0
+    cross = np.cross(e1, e2)
+    double_area = np.linalg.norm(cross, axis=1)
+    ng = cross / np.maximum(double_area, 1e-30)[:, None]
+    emitter = np.asarray(d.emitter)[order]
+    radiance = np.zeros((len(order), 3))
+    if len(d.area_radiance):
+        radiance = np.where(emitter[:, None] >= 0, np.asarray(d.area_radiance)[np.maximum(emitter, 0)], 0.0)
+    points = np.concatenate([p0, p1, p2]) if len(order) else np.zeros((1, 3))
+    bbox_min, bbox_max = points.min(axis=0), points.max(axis=0)
+    radius = 0.5 * float(np.linalg.norm(bbox_max - bbox_min))
+    tris = Triangles(p0=_soa(p0), e1=_soa(e1), e2=_soa(e2), ng=_soa(ng),
+                     n0=_soa(np.asarray(d.n0)[order]), n1=_soa(np.asarray(d.n1)[order]),
+                     n2=_soa(np.asarray(d.n2)[order]),
+                     material=jnp.asarray(np.asarray(d.material)[order], jnp.int32),
+                     radiance=_soa(radiance))
+    arrays = SceneArrays(accel=bvh, tris=tris, materials=bsdf.pack_materials(d.bsdfs),
+                         lights=lights.make_lights(0.5 * double_area, radiance, d.env_radiance, radius),
+                         camera=camera.make_camera(d.camera))
+    return Scene(description=d, arrays=arrays, bbox_min=bbox_min, bbox_max=bbox_max)

@@ -1,0 +1,218 @@
+"""Shapes of the Mitsuba 3 subset as triangle meshes, and their world-space triangles.
+
+``rectangle`` is [-1, 1]² at z = 0 with normal +z; ``cube`` is [-1, 1]³ with flat outward
+normals; ``obj`` and ``ply`` are read from files. As in Mitsuba 3, a mesh file's vertex normals
+become shading normals; when a file has none (and ``face_normals`` is false) they are
+recomputed in world space, weighting each face normal by the angle it spans at the vertex
+(Thürmer & Wüthrich 1998, Mitsuba's ``Mesh::recompute_vertex_normals``).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import transform
+
+
+@dataclass
+class Mesh:
+    """Object-space mesh: ``positions`` [V, 3], ``faces`` [F, 3] and optional ``normals`` [V, 3]."""
+    positions: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+
+
+@dataclass
+class Triangles:
+    """World-space triangles: vertices ``p0, p1, p2`` and unit shading normals ``n0, n1, n2``
+    (each [T, 3] float64). The geometric normal is ``normalize((p1 − p0) × (p2 − p0))``."""
+    p0: np.ndarray
+    p1: np.ndarray
+    p2: np.ndarray
+    n0: np.ndarray
+    n1: np.ndarray
+    n2: np.ndarray
+
+    def __len__(self):
+        return len(self.p0)
+
+    def areas(self):
+        return 0.5 * np.linalg.norm(np.cross(self.p1 - self.p0, self.p2 - self.p0), axis=1)
+
+
+def rectangle() -> Mesh:
+    p = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)
+    return Mesh(p, np.array([[0, 1, 2], [0, 2, 3]]), np.tile([0.0, 0.0, 1.0], (4, 1)))
+
+
+def cube() -> Mesh:
+    """Six quads, four vertices each, counter-clockwise seen from outside."""
+    positions, normals, faces = [], [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            n = np.zeros(3)
+            n[axis] = sign
+            u, v = np.zeros(3), np.zeros(3)
+            u[(axis + 1) % 3], v[(axis + 2) % 3] = 1.0, sign   # u × v = n
+            base = len(positions)
+            positions += [n - u - v, n + u - v, n + u + v, n - u + v]
+            normals += [n] * 4
+            faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
+    return Mesh(np.array(positions), np.array(faces), np.array(normals))
+
+
+def _fan(polygon):
+    """Triangulate a polygon as a fan around its first vertex (as Mitsuba's OBJ loader does)."""
+    return [[polygon[0], polygon[i], polygon[i + 1]] for i in range(1, len(polygon) - 1)]
+
+
+def read_obj(filename) -> Mesh:
+    """A Wavefront OBJ with Mitsuba 3's vertex semantics.
+
+    Each distinct ``v/vt/vn`` index triple of the faces becomes one vertex, numbered in order
+    of first use; polygons are fans; ``vn`` normals are kept when the faces reference them.
+    Raises ``ValueError`` on malformed lines or bad indices.
+    """
+    v, vn, nvt = [], [], 0
+    keys, faces = {}, []
+    with open(filename, "r", encoding="utf-8", errors="replace") as f:
+        for number, line in enumerate(f, 1):
+            tokens = line.split()
+            if not tokens:
+                continue
+            try:
+                if tokens[0] == "v":
+                    v.append([float(t) for t in tokens[1:4]])
+                    if len(v[-1]) != 3:
+                        raise ValueError
+                elif tokens[0] == "vn":
+                    vn.append([float(t) for t in tokens[1:4]])
+                    if len(vn[-1]) != 3:
+                        raise ValueError
+                elif tokens[0] == "vt":
+                    nvt += 1
+                elif tokens[0] == "f":
+                    polygon = []
+                    for token in tokens[1:]:
+                        parts = (token.split("/") + ["", ""])[:3]
+                        key = []
+                        for part, count in zip(parts, (len(v), nvt, len(vn))):
+                            i = int(part) if part else 0
+                            i = count + 1 + i if i < 0 else i
+                            if i > count or (i == 0 and part):
+                                raise IndexError(token)
+                            key.append(i)
+                        if key[0] == 0:
+                            raise IndexError(token)
+                        polygon.append(keys.setdefault(tuple(key), len(keys)))
+                    if len(polygon) < 3:
+                        raise ValueError
+                    faces += _fan(polygon)
+            except IndexError as e:
+                raise ValueError(f"line {number}: face refers to a missing vertex ({e})") from None
+            except ValueError:
+                raise ValueError(f"line {number}: could not parse \"{line.strip()}\"") from None
+    positions = np.array(v, np.float64).reshape(-1, 3)
+    order = list(keys)
+    vertex_positions = positions[[k[0] - 1 for k in order]].reshape(-1, 3)
+    normals = None
+    if vn:
+        table = np.vstack([np.zeros((1, 3)), np.array(vn, np.float64)])
+        normals = table[[k[2] for k in order]]   # a vertex without vn gets 0 (face normal)
+    return Mesh(vertex_positions, np.array(faces, np.int64).reshape(-1, 3), normals)
+
+
+def read_ply(filename) -> Mesh:
+    """A PLY file (ASCII or binary) through trimesh's reader, vertices in file order.
+
+    ``nx, ny, nz`` vertex properties become the normals; quads are split as fans.
+    """
+    from trimesh.exchange.ply import load_ply
+
+    with open(filename, "rb") as f:
+        data = load_ply(f)
+    faces = np.asarray(data.get("faces", np.zeros((0, 3))), np.int64)
+    if faces.ndim != 2 or faces.shape[1] < 3:
+        raise ValueError("faces must be triangles or quads")
+    if faces.shape[1] > 3:
+        faces = np.array([t for poly in faces for t in _fan(poly)], np.int64).reshape(-1, 3)
+    positions = np.asarray(data["vertices"], np.float64).reshape(-1, 3)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(positions)):
+        raise ValueError("a face refers to a missing vertex")
+    normals = data.get("vertex_normals")
+    return Mesh(positions, faces, None if normals is None else np.asarray(normals, np.float64))
+
+
+def _unit_angle(a, b):
+    """Angle between unit vectors ``a, b`` [N, 3], accurate near 0 and π (Mitsuba's unit_angle)."""
+    d = np.einsum("ij,ij->i", a, b)
+    half = 0.5 * np.linalg.norm(np.where((d < 0)[:, None], a + b, a - b), axis=1)
+    theta = 2 * np.arcsin(np.clip(half, 0.0, 1.0))
+    return np.where(d < 0, np.pi - theta, theta)
+
+
+def _normalize_rows(v):
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    ok = np.isfinite(length) & (length > 0)
+    return np.where(ok, v / np.where(ok, length, 1.0), 0.0)
+
+
+def smooth_normals(positions, faces):
+    """Angle-weighted vertex normals ``Σ_faces θ_v n_f`` normalised; 0 where undefined."""
+    p = [positions[faces[:, k]] for k in range(3)]
+    n = np.cross(p[1] - p[0], p[2] - p[0])
+    valid = np.linalg.norm(n, axis=1) > 0
+    n = _normalize_rows(n)
+    acc = np.zeros_like(positions)
+    for k in range(3):
+        e1 = _normalize_rows(p[(k + 1) % 3] - p[k])
+        e2 = _normalize_rows(p[(k + 2) % 3] - p[k])
+        weight = np.where(valid, _unit_angle(e1, e2), 0.0)
+        np.add.at(acc, faces[:, k], n * weight[:, None])
+    return _normalize_rows(acc)
+
+
+def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=False):
+    """The mesh's triangles in world space, degenerate ones removed.
+
+    Shading normals: the face normal when ``face_normals``; else the mesh's normals through
+    the inverse transpose of ``to_world``; else smooth normals of the world-space mesh. A
+    missing or zero shading normal falls back to the face normal. As in Mitsuba 3 (the
+    ``rectangle`` included), a mirroring ``to_world`` turns the geometric normal but not the
+    shading normals. ``flip_normals`` reverses the winding and negates the shading normals
+    (Mitsuba flips both ``si.n`` and ``si.sh_frame.n``). A triangle is degenerate when twice its area is
+    ≤ 1e-8 · (longest edge)², evaluated on the float32-rounded vertices.
+
+    Returns ``(Triangles, dropped_count)``; raises ``ValueError`` for non-finite vertices.
+    """
+    bad = ~np.all(np.isfinite(mesh.positions), axis=1)
+    if bad.any():
+        raise ValueError(f"the mesh has {int(bad.sum())} vertex position(s) that are NaN or Inf")
+    positions = transform.transform_points(to_world, mesh.positions)
+    if not np.all(np.isfinite(positions)):
+        raise ValueError("to_world maps vertex positions to NaN or Inf")
+    positions = positions.astype(np.float32).astype(np.float64)
+    faces = mesh.faces
+    p = [positions[faces[:, k]] for k in range(3)]
+    cross = np.cross(p[1] - p[0], p[2] - p[0])
+    ng = _normalize_rows(cross)
+
+    if face_normals:
+        vertex_normals = None
+    elif mesh.normals is not None:
+        finite = np.nan_to_num(mesh.normals, nan=0.0, posinf=0.0, neginf=0.0)
+        vertex_normals = transform.transform_normals(to_world, finite)
+    else:
+        vertex_normals = smooth_normals(positions, faces)
+    n = []
+    for k in range(3):
+        nk = ng if vertex_normals is None else vertex_normals[faces[:, k]]
+        ok = np.linalg.norm(nk, axis=1) > 0.5
+        n.append(np.where(ok[:, None], nk, ng))
+
+    edge2 = np.max([np.sum((p[(k + 1) % 3] - p[k]) ** 2, axis=1) for k in range(3)], axis=0)
+    keep = np.linalg.norm(cross, axis=1) > 1e-8 * edge2
+    if flip_normals:
+        p[1], p[2], n[1], n[2] = p[2], p[1], n[2], n[1]
+        n = [-x for x in n]
+    tris = Triangles(*(x[keep] for x in p), *(x[keep] for x in n))
+    return tris, int(len(faces) - keep.sum())

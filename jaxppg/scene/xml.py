@@ -1,0 +1,367 @@
+"""Mitsuba 3 XML: a line-numbered element tree, ``$name`` parameters and typed property values.
+
+Parsing is in three steps, all on the host:
+
+1. :func:`parse` builds a tree of :class:`Node` (tag, attributes, children, source line) with
+   expat, so every later error can name ``file:line``.
+2. :func:`substitute_parameters` walks the tree in document order; a top-level
+   ``<default name value>`` defines ``$name`` unless the caller already set it, and every
+   ``$name`` in an attribute value is replaced (an unknown one is an error, as in Mitsuba 3).
+3. :func:`property_value` turns a property element (``<float>``, ``<rgb>``, ``<transform>``, ...)
+   into a Python value; :class:`Properties` hands those values to a plugin and reports any
+   parameter the plugin did not use, like Mitsuba's "unreferenced property" error.
+"""
+import math
+import re
+import warnings
+from dataclasses import dataclass, field
+from xml.parsers import expat
+
+import numpy as np
+
+from ..errors import SceneError
+from . import transform
+
+PROPERTY_TAGS = {"integer", "float", "boolean", "string", "rgb", "spectrum", "point", "vector",
+                 "transform"}
+_NAME = r"[A-Za-z_][A-Za-z0-9_]*"
+_PARAM = re.compile(rf"\$({_NAME})")
+
+
+@dataclass
+class Node:
+    """One XML element with the line it starts on."""
+    tag: str
+    attrs: dict
+    line: int
+    children: list = field(default_factory=list)
+
+    def describe(self) -> str:
+        """The element as a user wrote it, for messages: ``<shape type="obj" id="a">``."""
+        shown = "".join(f' {k}="{self.attrs[k]}"' for k in ("type", "name", "id", "value")
+                        if k in self.attrs)
+        return f"<{self.tag}{shown}>"
+
+
+class Context:
+    """The file being loaded: builds errors and warnings that name ``file:line: <element>``."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def error(self, node, message) -> SceneError:
+        return SceneError.at(self.path, node.line if node else None,
+                             node.describe() if node else None, message)
+
+    def warn(self, node, message):
+        warnings.warn(f"{self.path}:{node.line}: {node.describe()}: {message}", stacklevel=3)
+
+
+def parse(path: str, ctx: Context) -> Node:
+    """The element tree of the XML file ``path``; malformed XML names the parser's line."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read the scene file: {e.strerror or e}") from None
+    parser = expat.ParserCreate()
+    stack = [Node("#document", {}, 0)]
+
+    def start(tag, attrs):
+        node = Node(tag, dict(attrs), parser.CurrentLineNumber)
+        stack[-1].children.append(node)
+        stack.append(node)
+
+    def end(_tag):
+        stack.pop()
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    try:
+        parser.Parse(data, True)
+    except expat.ExpatError as e:
+        raise SceneError.at(path, e.lineno, None,
+                            f"malformed XML: {expat.ErrorString(e.code)} (column {e.offset + 1})"
+                            ) from None
+    root = stack[0].children[0]
+    if root.tag != "scene":
+        raise ctx.error(root, "the root element must be <scene>")
+    version = root.attrs.get("version")
+    if version is None:
+        raise ctx.error(root, "missing version attribute (expected version=\"3.x.y\")")
+    if not re.fullmatch(r"3(\.\d+){0,2}", version.strip()):
+        raise ctx.error(root, f"unsupported scene version '{version}' (only version 3 files)")
+    return root
+
+
+def _format_parameter(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+def substitute_parameters(root: Node, overrides: dict, ctx: Context):
+    """Apply ``<default>`` and ``$name`` substitution in place, in document order.
+
+    ``overrides`` (the caller's keyword arguments) win over ``<default>`` values. A ``$name``
+    used before any definition, or an override that no ``<default>`` declares and no
+    attribute uses, is an error.
+    """
+    params = {k: _format_parameter(v) for k, v in overrides.items()}
+    known = set()
+
+    def replace(node, text):
+        def one(match):
+            name = match.group(1)
+            if name not in params:
+                raise ctx.error(node, f"undefined parameter ${name} (declare it with "
+                                      f"<default name=\"{name}\" value=\"...\"/>)")
+            known.add(name)
+            return params[name]
+        return _PARAM.sub(one, text)
+
+    def visit(node, top_level):
+        node.attrs = {k: replace(node, v) for k, v in node.attrs.items()}
+        if node.tag == "default":
+            if not top_level:
+                raise ctx.error(node, "<default> must be a child of <scene>")
+            if set(node.attrs) != {"name", "value"}:
+                raise ctx.error(node, "<default> takes exactly the attributes name and value")
+            name = node.attrs["name"]
+            if not re.fullmatch(_NAME, name):
+                raise ctx.error(node, f"invalid parameter name '{name}'")
+            params.setdefault(name, node.attrs["value"])
+            known.add(name)
+        for child in node.children:
+            visit(child, node is root)
+
+    visit(root, False)
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise SceneError(f"{ctx.path}: unknown scene parameter(s) {', '.join(unknown)}: the "
+                         "file declares no <default> of that name and uses no such $name")
+
+
+# --- typed values -------------------------------------------------------------------------
+
+def parse_float(text: str, node: Node, ctx: Context, what="value") -> float:
+    """A finite float (Mitsuba's parser accepts the same spellings; NaN/Inf are rejected)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise ctx.error(node, f"could not parse floating point {what} \"{text}\"") from None
+    if not math.isfinite(value):
+        raise ctx.error(node, f"{what} must be finite, got \"{text}\"")
+    return value
+
+
+def parse_floats(text: str, node: Node, ctx: Context, what="value") -> list:
+    """Numbers separated by commas and/or whitespace, e.g. ``"0.1, 0.2 0.3"``."""
+    parts = [p for p in re.split(r"[,\s]+", text.strip()) if p]
+    return [parse_float(p, node, ctx, what) for p in parts]
+
+
+def _attrs(node, ctx, required=(), optional=()):
+    allowed = {"name", *required, *optional}
+    for k in node.attrs:
+        if k not in allowed:
+            raise ctx.error(node, f"unexpected attribute \"{k}\"")
+    for k in required:
+        if k not in node.attrs:
+            raise ctx.error(node, f"missing attribute \"{k}\"")
+
+
+def parse_vector3(node: Node, ctx: Context, *, default=0.0, value_attr="value") -> tuple:
+    """Three floats from ``value="x, y, z"`` or from ``x``/``y``/``z`` attributes."""
+    if value_attr in node.attrs:
+        if any(k in node.attrs for k in "xyz"):
+            raise ctx.error(node, f"give either \"{value_attr}\" or x/y/z, not both")
+        v = parse_floats(node.attrs[value_attr], node, ctx)
+        if len(v) != 3:
+            raise ctx.error(node, f"\"{value_attr}\" needs 3 numbers, got {len(v)}")
+        return tuple(v)
+    return tuple(parse_float(node.attrs[k], node, ctx, k) if k in node.attrs else default
+                 for k in "xyz")
+
+
+def parse_transform(node, ctx):
+    """The matrix of a ``<transform>`` element: its operations composed in document order
+    (``translate``, ``rotate``, ``scale``, ``matrix`` row-major, ``lookat``)."""
+    def check(op, allowed):
+        for k in op.attrs:
+            if k not in allowed:
+                hint = (" (Mitsuba 3 takes the rotation axis as value=\"x, y, z\" or x/y/z)"
+                        if op.tag == "rotate" and k == "axis" else "")
+                raise ctx.error(op, f"unexpected attribute \"{k}\"{hint}")
+
+    m = transform.identity()
+    for op in node.children:
+        if op.children:
+            raise ctx.error(op, "a transform operation has no children")
+        if op.tag == "translate":
+            check(op, {"value", "x", "y", "z"})
+            step = transform.translate(parse_vector3(op, ctx))
+        elif op.tag == "scale":
+            check(op, {"value", "x", "y", "z"})
+            if "value" in op.attrs and len(parse_floats(op.attrs["value"], op, ctx)) == 1:
+                s = parse_float(op.attrs["value"], op, ctx)
+                step = transform.scale((s, s, s))
+            else:
+                step = transform.scale(parse_vector3(op, ctx, default=1.0))
+        elif op.tag == "rotate":
+            check(op, {"value", "x", "y", "z", "angle"})
+            if "angle" not in op.attrs:
+                raise ctx.error(op, "missing attribute \"angle\" (degrees)")
+            axis = parse_vector3(op, ctx)
+            if not any(axis):
+                raise ctx.error(op, "the rotation axis is zero")
+            if abs(np.linalg.norm(axis) - 1) > 1e-4:
+                ctx.warn(op, f"rotation axis {axis} is not unit length; like Mitsuba 3 it is "
+                             "used as given, which also scales")
+            step = transform.rotate(axis, parse_float(op.attrs["angle"], op, ctx, "angle"))
+        elif op.tag == "matrix":
+            check(op, {"value"})
+            if "value" not in op.attrs:
+                raise ctx.error(op, "missing attribute \"value\"")
+            v = parse_floats(op.attrs["value"], op, ctx)
+            if len(v) == 16:
+                step = np.array(v).reshape(4, 4)
+            elif len(v) == 9:
+                step = transform.identity()
+                step[:3, :3] = np.array(v).reshape(3, 3)
+            else:
+                raise ctx.error(op, f"a matrix needs 16 (or 9) numbers, got {len(v)}")
+        elif op.tag == "lookat":
+            check(op, {"origin", "target", "up"})
+            for k in ("origin", "target"):
+                if k not in op.attrs:
+                    raise ctx.error(op, f"missing attribute \"{k}\"")
+            vec = {k: parse_vector3(op, ctx, value_attr=k) for k in ("origin", "target", "up")
+                   if k in op.attrs}
+            try:
+                step = transform.look_at(vec["origin"], vec["target"], vec.get("up"))
+            except ValueError as e:
+                raise ctx.error(op, str(e)) from None
+        else:
+            raise ctx.error(op, f"unknown transform operation <{op.tag}> (expected translate, "
+                                "rotate, scale, matrix or lookat)")
+        m = step @ m
+    if not np.all(np.isfinite(m)):
+        raise ctx.error(node, "the transform is not finite")
+    return m
+
+
+
+def property_value(node: Node, ctx: Context):
+    """The Python value of a property element.
+
+    ``integer`` → int, ``float`` → float, ``boolean`` → bool, ``string`` → str,
+    ``rgb`` → (r, g, b) (one number means grey), ``spectrum`` → float (constant spectra only),
+    ``point``/``vector`` → (x, y, z), ``transform`` → float64 [4, 4] matrix.
+    """
+    tag = node.tag
+    if tag == "transform":
+        _attrs(node, ctx)
+        return parse_transform(node, ctx)
+    if tag in ("point", "vector"):
+        _attrs(node, ctx, optional=("value", "x", "y", "z"))
+        return parse_vector3(node, ctx)
+    _attrs(node, ctx, required=("value",))
+    text = node.attrs["value"]
+    if node.children:
+        raise ctx.error(node, "a property element has no children")
+    if tag == "integer":
+        if not re.fullmatch(r"\s*[+-]?\d+\s*", text):
+            raise ctx.error(node, f"could not parse integer value \"{text}\"")
+        return int(text)
+    if tag == "float":
+        return parse_float(text, node, ctx)
+    if tag == "boolean":
+        low = text.strip().lower()
+        if low not in ("true", "false"):
+            raise ctx.error(node, f"could not parse boolean value \"{text}\" "
+                                  "(must be \"true\" or \"false\")")
+        return low == "true"
+    if tag == "string":
+        return text
+    if tag == "rgb":
+        v = parse_floats(text, node, ctx)
+        if len(v) == 1:
+            v = v * 3
+        if len(v) != 3:
+            raise ctx.error(node, f"an rgb value needs 1 or 3 numbers, got {len(v)}")
+        return tuple(v)
+    if tag == "spectrum":
+        if ":" in text:
+            raise ctx.error(node, "only constant spectra (a single value) are supported, "
+                                  "not wavelength:value lists")
+        v = parse_floats(text, node, ctx)
+        if len(v) != 1:
+            raise ctx.error(node, "only constant spectra (a single value) are supported")
+        return v[0]
+    raise ctx.error(node, f"unknown property tag <{tag}>")
+
+
+class Properties:
+    """The property children of a plugin element, read by name and type.
+
+    Each getter marks its parameter as used; :meth:`check_unused` rejects the rest, so that a
+    misspelled or unsupported parameter is an error instead of being silently ignored.
+    """
+
+    _TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,),
+              "spectrum": (int, float, tuple)}
+
+    def __init__(self, node: Node, ctx: Context):
+        self.node, self.ctx = node, ctx
+        self.values = {}
+        for child in node.children:
+            if child.tag not in PROPERTY_TAGS:
+                continue
+            name = child.attrs.get("name")
+            if not name:
+                raise ctx.error(child, "missing attribute \"name\"")
+            if name in self.values:
+                raise ctx.error(child, f"parameter '{name}' is given twice")
+            self.values[name] = (property_value(child, ctx), child)
+        self.used = set()
+
+    def __contains__(self, name):
+        return name in self.values
+
+    def get(self, name, kind, default=None):
+        """The value of ``name`` checked to be of ``kind`` (int/float/bool/str/spectrum)."""
+        if name not in self.values:
+            return default
+        self.used.add(name)
+        value, child = self.values[name]
+        types = self._TYPES[kind]
+        if isinstance(value, bool) and bool not in types or not isinstance(value, types):
+            raise self.ctx.error(child, f"parameter '{name}' has the wrong type "
+                                        f"(expected {kind}, got <{child.tag}>)")
+        return float(value) if kind == "float" else value
+
+    def transform(self, name):
+        """The 4×4 matrix of ``<transform name=...>``, identity when absent."""
+        if name not in self.values:
+            return transform.identity()
+        self.used.add(name)
+        value, child = self.values[name]
+        if child.tag != "transform":
+            raise self.ctx.error(child, f"parameter '{name}' must be a <transform>")
+        return value
+
+    def line_of(self, name):
+        """The element that gave parameter ``name`` (for messages), or the plugin element."""
+        return self.values[name][1] if name in self.values else self.node
+
+    def raw(self):
+        """All values by name, marking them used (for plugins kept as raw parameters)."""
+        self.used.update(self.values)
+        return {k: v for k, (v, _) in self.values.items()}
+
+    def check_unused(self):
+        for name, (_, child) in self.values.items():
+            if name not in self.used:
+                raise self.ctx.error(child, f"unsupported parameter '{name}' for "
+                                            f"{self.node.describe()}")

@@ -1,0 +1,482 @@
+"""BSDFs: Mitsuba 3 parameters and defaults, agreement with Mitsuba 3 itself (an independent
+implementation), sampling that follows the pdf (chi-square), weight = f cos / pdf, energy."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxppg.render import bsdf, fresnel, microfacet
+from sphere_chi2 import fine_grid, sphere_fit_pvalue
+
+mi = pytest.importorskip("mitsuba")
+mi.set_variant("scalar_rgb")
+
+
+
+def _padded(fn):
+    """``fn`` jitted, with the batch padded to a multiple of 1024 so that tests share compiles."""
+    jitted = jax.jit(fn)
+
+    def call(mats, mid, *args):
+        n = mid.shape[0]
+        size = -(-n // 1024) * 1024
+
+        def pad(a):
+            a = jnp.asarray(a)
+            return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, size - n)], mode="edge")
+        out = jitted(mats, pad(mid), *(pad(a) for a in args))
+        return jax.tree_util.tree_map(lambda a: a[..., :n], out)
+    return call
+
+
+EVAL_PDF = _padded(bsdf.eval_pdf)
+PDF = _padded(bsdf.pdf)
+SAMPLE = _padded(bsdf.sample)
+CU = (0.200438, 0.924033, 1.10221)     # copper-like complex IOR, rgb
+CU_K = (3.91295, 2.45285, 2.14219)
+GGX = {"distribution": "ggx"}
+
+# (id, type, props, nested (type, props) or None)
+SPECS = [
+    ("diffuse_default", "diffuse", {}, None),
+    ("diffuse_rgb", "diffuse", {"reflectance": (0.2, 0.5, 0.8)}, None),
+    ("twosided_diffuse", "twosided", {}, ("diffuse", {"reflectance": (0.7, 0.3, 0.1)})),
+    ("twosided_roughconductor", "twosided", {},
+     ("roughconductor", {**GGX, "alpha": 0.3, "eta": CU, "k": CU_K})),
+    ("twosided_conductor", "twosided", {}, ("conductor", {"eta": CU, "k": CU_K})),
+    ("conductor_mirror", "conductor", {}, None),
+    ("conductor_etak", "conductor", {"eta": CU, "k": CU_K, "specular_reflectance": 0.8}, None),
+    ("roughconductor_default", "roughconductor", dict(GGX), None),
+    ("roughconductor_0.05", "roughconductor", {**GGX, "alpha": 0.05, "eta": CU, "k": CU_K}, None),
+    ("roughconductor_0.3", "roughconductor", {**GGX, "alpha": 0.3, "eta": 1.5, "k": 2.0,
+                                              "specular_reflectance": (0.9, 0.8, 0.7)}, None),
+    ("roughconductor_0.8", "roughconductor", {**GGX, "alpha": 0.8, "eta": CU, "k": CU_K}, None),
+    ("dielectric_default", "dielectric", {}, None),
+    ("dielectric_water", "dielectric", {"int_ior": "water", "ext_ior": 1.2,
+                                        "specular_transmittance": (0.5, 0.7, 0.9)}, None),
+    ("dielectric_inverted", "dielectric", {"int_ior": 1.0, "ext_ior": "diamond",
+                                           "specular_reflectance": 0.6}, None),
+    ("roughdielectric_0.05", "roughdielectric", {**GGX, "alpha": 0.05}, None),
+    ("roughdielectric_0.3", "roughdielectric", {**GGX, "alpha": 0.3, "int_ior": "diamond",
+                                                "specular_transmittance": (0.5, 0.7, 0.9)}, None),
+    ("roughdielectric_0.8", "roughdielectric", {**GGX, "alpha": 0.8, "int_ior": 1.0,
+                                                "ext_ior": 1.33}, None),
+]
+SPEC_IDS = [s[0] for s in SPECS]
+ALL_SPECS = SPECS + [(t + "_1e-4", t, {**GGX, "alpha": 1e-4}, None)
+                     for t in ("roughconductor", "roughdielectric")]
+DELTA = {"twosided_conductor", "conductor_mirror", "conductor_etak", "dielectric_default", "dielectric_water",
+         "dielectric_inverted"}
+
+
+def _material(spec):
+    _, type_name, props, nested = spec
+    inner = [bsdf.make_material(nested[0], nested[1], [])] if nested else []
+    return bsdf.make_material(type_name, props, inner)
+
+
+def _mitsuba(spec):
+    def conv(type_name, props):
+        d = {"type": type_name}
+        for k, v in props.items():
+            d[k] = {"type": "rgb", "value": list(v)} if isinstance(v, tuple) else v
+        return d
+    _, type_name, props, nested = spec
+    d = conv(type_name, props)
+    if nested:
+        d["inner"] = conv(*nested)
+    return mi.load_dict(d)
+
+
+def _table(spec):
+    """A table with ``spec`` at index 0 (always the same size, so that compiles are shared)."""
+    return bsdf.pack_materials([_material(s) for s in [spec] + ALL_SPECS[1:]])
+
+
+def _unit(n, seed):
+    v = np.random.default_rng(seed).normal(size=(3, n))
+    return (v / np.linalg.norm(v, axis=0)).astype(np.float32)
+
+
+def _polar(theta_deg, phi_deg=30.0):
+    t, p = np.radians(theta_deg), np.radians(phi_deg)
+    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], np.float32)
+
+
+def _direction_pairs():
+    """Random pairs plus the hard cases: normal incidence, grazing, mirror and refraction peaks."""
+    n = 300
+    wi, wo = _unit(n, 1), _unit(n, 2)
+    special_wi = [_polar(0.0), _polar(89.9), _polar(45.0), _polar(135.0), _polar(179.0), _polar(70)]
+    extra_wi, extra_wo = [], []
+    for w in special_wi:
+        mirror = np.array([-w[0], -w[1], w[2]])
+        for o in (mirror, -w, np.array([0, 0, 1.0]), np.array([0, 0, -1.0]),
+                  mirror * np.array([1, 1, -1]), _polar(80, 200), _polar(100, 200)):
+            extra_wi.append(w)
+            extra_wo.append(o / np.linalg.norm(o))
+    wi = np.concatenate([wi, np.array(extra_wi, np.float32).T], axis=1)
+    wo = np.concatenate([wo, np.array(extra_wo, np.float32).T], axis=1)
+    return wi, wo
+
+
+def _si(w):
+    si = mi.SurfaceInteraction3f()
+    si.wi = mi.Vector3f(*[float(c) for c in w])
+    return si
+
+
+# ------------------------------------------------------------------ host side: parameters
+
+def test_mitsuba_defaults():
+    """Defaults from Mitsuba 3's plugin documentation."""
+    d = bsdf.make_material("diffuse", {}, [])
+    assert d.kind == "diffuse" and d.reflectance == (0.5, 0.5, 0.5) and not d.twosided
+    c = bsdf.make_material("conductor", {}, [])
+    assert c.cond_eta == (0, 0, 0) and c.cond_k == (1, 1, 1) and c.reflectance == (1, 1, 1)
+    rc = bsdf.make_material("roughconductor", {"distribution": "ggx"}, [])
+    assert rc.alpha == pytest.approx(0.1)
+    for t in ("dielectric", "roughdielectric"):
+        m = bsdf.make_material(t, {"distribution": "ggx"} if t[0] == "r" else {}, [])
+        assert m.eta == pytest.approx(1.5046 / 1.000277)
+        assert m.reflectance == (1, 1, 1) and m.transmittance == (1, 1, 1)
+    assert bsdf.make_material("dielectric", {"int_ior": "Diamond", "ext_ior": "water"},
+                              []).eta == pytest.approx(2.419 / 1.3330)
+    assert bsdf.make_material("diffuse", {"reflectance": 0.25}, []).reflectance == (0.25,) * 3
+    assert bsdf.make_material("roughconductor", {**GGX, "alpha_u": 0.2, "alpha_v": 0.2},
+                              []).alpha == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("type_name,props,nested,words", [
+    ("diffuse", {"foo": 1.0}, [], ["foo", "diffuse"]),
+    ("roughconductor", {}, [], ["distribution", "ggx", "beckmann"]),
+    ("roughdielectric", {"distribution": "beckmann"}, [], ["distribution", "ggx"]),
+    ("roughconductor", {**GGX, "alpha_u": 0.1, "alpha_v": 0.3}, [], ["alpha_u", "alpha_v"]),
+    ("conductor", {"material": "Au"}, [], ["material", "eta", "k"]),
+    ("dielectric", {"int_ior": "glass"}, [], ["int_ior", "glass", "bk7"]),
+    ("dielectric", {"int_ior": 1.5, "ext_ior": 1.5}, [], ["int_ior", "ext_ior"]),
+    ("dielectric", {"eta": 1.3}, [], ["eta", "dielectric"]),
+    ("diffuse", {"reflectance": "red"}, [], ["reflectance"]),
+    ("roughconductor", {**GGX, "alpha": -0.1}, [], ["alpha"]),
+    ("twosided", {}, [("dielectric", {})], ["twosided", "dielectric"]),
+    ("twosided", {}, [], ["twosided"]),
+    ("plastic", {}, [], ["plastic"]),
+])
+def test_unsupported_input_names_the_parameter(type_name, props, nested, words):
+    inner = [bsdf.make_material(t, p, []) for t, p in nested]
+    with pytest.raises(ValueError) as err:
+        bsdf.make_material(type_name, props, inner)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+
+
+def test_pack_materials_table():
+    mats = bsdf.pack_materials([_material(s) for s in SPECS])
+    m = len(SPECS)
+    assert mats.kind.shape == (m,) and mats.reflectance.shape == (3, m)
+    assert mats.kind.dtype == jnp.int32 and mats.alpha.dtype == jnp.float32
+    smooth = np.asarray(bsdf.is_smooth(mats, jnp.arange(m)))
+    assert [not s for s in smooth] == [sid in DELTA for sid in SPEC_IDS]
+
+
+# ------------------------------------------------------------------ against Mitsuba 3
+
+def _close(ours, ref, rtol=2e-4, scale_atol=1e-6):
+    ref = np.asarray(ref, np.float64)
+    atol = scale_atol * max(np.abs(ref).max(), 1e-3)
+    bad = np.abs(np.asarray(ours) - ref) > rtol * np.abs(ref) + atol
+    return np.flatnonzero(bad.reshape(-1, ref.shape[-1]).any(axis=0) if ref.ndim > 1
+                          else bad)
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
+def test_eval_and_pdf_match_mitsuba(spec):
+    wi, wo = _direction_pairs()
+    n = wi.shape[1]
+    f, p = (np.asarray(x) for x in EVAL_PDF(_table(spec), jnp.zeros(n, jnp.int32),
+                                            jnp.asarray(wi), jnp.asarray(wo)))
+    b, ctx = _mitsuba(spec), mi.BSDFContext()
+    f_ref = np.array([b.eval(ctx, _si(wi[:, i]), mi.Vector3f(*wo[:, i])) for i in range(n)]).T
+    p_ref = np.array([b.pdf(ctx, _si(wi[:, i]), mi.Vector3f(*wo[:, i])) for i in range(n)])
+    if spec[0] in DELTA:   # no non-delta lobe: both are zero everywhere
+        assert not np.any(f_ref) and not np.any(p_ref)
+    else:
+        assert (p_ref > 0).sum() > n // 5
+    # A reflection pair's pdf is defined by the inputs only to within the mismatch of
+    # wi·h and wo·h (h = normalize(wi + wo)), equal for exact unit vectors: float32 inputs
+    # near grazing mirror configurations make it ~1e-2, and the two codes use wi·h / wo·h
+    # differently, so the pdf tolerance widens by that (float64) mismatch.
+    w64i, w64o = wi.astype(np.float64), wo.astype(np.float64)
+    h = w64i + w64o
+    h /= np.maximum(np.linalg.norm(h, axis=0), 1e-300)
+    di, do = np.sum(w64i * h, 0), np.sum(w64o * h, 0)
+    mismatch = np.where(w64i[2] * w64o[2] > 0, np.abs(di - do) / np.maximum(np.abs(di), 1e-300), 0)
+    bad_f, bad_p = _close(f, f_ref), _close(p, p_ref, rtol=2e-4 + 2 * mismatch)
+    assert bad_f.size == 0, (wi[:, bad_f[0]], wo[:, bad_f[0]], f[:, bad_f[0]], f_ref[:, bad_f[0]])
+    assert bad_p.size == 0, (wi[:, bad_p[0]], wo[:, bad_p[0]], p[bad_p[0]], p_ref[bad_p[0]])
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
+def test_sample_matches_mitsuba(spec):
+    """Non-delta: at Mitsuba's sampled directions our pdf equals its pdf and our f cos / pdf
+    its weight. Delta: the same uniforms give the same direction, weight and probability."""
+    n = 300
+    rng = np.random.default_rng(3)
+    wi = np.concatenate([_unit(n - 3, 4), np.stack([_polar(0), _polar(89.5), _polar(160)], 1)], 1)
+    u = rng.random((3, n)).astype(np.float32)
+    b, ctx = _mitsuba(spec), mi.BSDFContext()
+    ref = [b.sample(ctx, _si(wi[:, i]), float(u[0, i]), mi.Point2f(float(u[1, i]), float(u[2, i])))
+           for i in range(n)]
+    wo_ref = np.array([r[0].wo for r in ref], np.float32).T
+    pdf_ref = np.array([r[0].pdf for r in ref])
+    w_ref = np.array([r[1] for r in ref]).T
+    valid = np.any(w_ref > 0, axis=0)
+    assert valid.sum() > n // 4
+    mats, mid = _table(spec), jnp.zeros(n, jnp.int32)
+    if spec[0] in DELTA:
+        s = SAMPLE(mats, mid, jnp.asarray(wi), jnp.asarray(u[0]), jnp.asarray(u[1:]))
+        assert np.all(np.asarray(s.delta))
+        assert np.array_equal(np.any(np.asarray(s.weight) > 0, axis=0), valid)
+        np.testing.assert_allclose(np.asarray(s.wo)[:, valid], wo_ref[:, valid], atol=2e-6)
+        np.testing.assert_allclose(np.asarray(s.weight), w_ref, rtol=2e-5, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(s.pdf)[valid], pdf_ref[valid], rtol=2e-5, atol=1e-7)
+        return
+    f, p = (np.asarray(x) for x in EVAL_PDF(mats, mid, jnp.asarray(wi), jnp.asarray(wo_ref)))
+    assert _close(p[valid], pdf_ref[valid]).size == 0
+    weight = f[:, valid] / p[valid]
+    assert _close(weight, w_ref[:, valid], rtol=5e-4).size == 0
+
+
+# ------------------------------------------------------------------ Fresnel closed forms
+
+def test_fresnel_closed_forms():
+    cos = jnp.asarray(np.linspace(-1, 1, 401), jnp.float32)
+    for eta in (1.5, 1 / 1.33, 2.4):
+        f, cos_t, eta_it, eta_ti = (np.asarray(x) for x in fresnel.dielectric(cos, jnp.float32(eta)))
+        c = np.asarray(cos, np.float64)
+        e_it = np.where(c >= 0, eta, 1 / eta)
+        # Snell's law, transmitted cosine on the other side (0 under total internal reflection)
+        sin_t2 = (1 - c ** 2) / e_it ** 2
+        ct = np.where(sin_t2 < 1, np.sqrt(np.maximum(1 - sin_t2, 0)), 0.0)
+        np.testing.assert_allclose(cos_t, -np.sign(c + 1e-30) * ct, atol=2e-6)
+        np.testing.assert_allclose(eta_it * eta_ti, 1.0, rtol=1e-6)
+        # Fresnel equations (s and p) in float64
+        ci = np.abs(c)
+        with np.errstate(invalid="ignore"):   # 0/0 at grazing TIR, replaced below
+            rs = (ci - e_it * ct) / (ci + e_it * ct)
+            rp = (ct - e_it * ci) / (ct + e_it * ci)
+        ref = np.where(sin_t2 >= 1, 1.0, 0.5 * (rs ** 2 + rp ** 2))
+        np.testing.assert_allclose(f, ref, atol=1e-5)   # steep near the critical angle
+        assert abs(f[-1] - ((eta - 1) / (eta + 1)) ** 2) < 1e-6
+        # a conductor with k = 0 is a dielectric seen from outside
+        fc = np.asarray(fresnel.conductor(cos[200:], jnp.float32(eta), jnp.float32(0.0)))
+        np.testing.assert_allclose(fc, f[200:], atol=2e-6)
+    # Mitsuba's material="none" (eta 0, k 1) reflects everything, exactly
+    assert np.all(np.asarray(fresnel.conductor(cos[200:], jnp.float32(0), jnp.float32(1))) == 1)
+
+
+# ------------------------------------------------------------------ sampling vs pdf
+
+def _microfacet_normal_grid():
+    dirs, dw = fine_grid(64, 64, 8)
+    up = dirs[2] > 0
+    return jnp.asarray(dirs[:, up]), dw[up]
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.3, 0.8])
+@pytest.mark.parametrize("theta", [0.0, 50.0, 85.0])
+def test_ggx_normalisation(alpha, theta):
+    """∫ D(m) cos θm dm = 1 and ∫ D_wi(m) dm = 1 (projected-area identity of Smith GGX)."""
+    m, dw = _microfacet_normal_grid()
+    a = jnp.full(m.shape[1:], alpha, jnp.float32)
+    d = np.asarray(microfacet.ggx_d(m, a))
+    assert abs(np.sum(d * np.asarray(m[2]) * dw) - 1.0) < 2e-3
+    wi = jnp.asarray(np.repeat(_polar(theta)[:, None], m.shape[1], 1))
+    dv = np.asarray(microfacet.visible_pdf(wi, m, a))
+    assert abs(np.sum(dv * dw) - 1.0) < 3e-3
+
+
+def _sample_batch(spec, wi, n, seed):
+    mats, mid = _table(spec), jnp.zeros(n, jnp.int32)
+    key1, key2 = jax.random.split(jax.random.PRNGKey(seed))
+    wib = jnp.asarray(np.repeat(wi[:, None], n, 1))
+    s = SAMPLE(mats, mid, wib, jax.random.uniform(key1, (n,)), jax.random.uniform(key2, (2, n)))
+    return mats, s
+
+
+def _pdf_at(mats, wi):
+    """The pdf for a fixed wi as a function of directions ``[3, K]``."""
+    def pdf_at(dirs):
+        k = dirs.shape[1]
+        return PDF(mats, jnp.zeros(k, jnp.int32), jnp.asarray(np.repeat(wi[:, None], k, 1)),
+                   jnp.asarray(dirs))
+    return pdf_at
+
+
+def _check_follows_pdf(spec, theta, n=100_000, seed=0, significance=1e-3, sub_phi=16):
+    wi = _polar(theta)
+    mats, s = _sample_batch(spec, wi, n, seed)
+    valid = np.asarray(s.pdf) > 0
+
+    pval, integral = sphere_fit_pvalue(_pdf_at(mats, wi), np.asarray(s.wo), valid, sub=sub_phi)
+    frac = valid.mean()
+    if frac == 0:   # one-sided material seen from the back: nothing to sample, zero density
+        assert integral == 0 and np.all(np.asarray(s.weight) == 0)
+        return
+    # the pdf integrates to the probability that a sample is valid (1 where it covers all)
+    assert integral < 1.0 + 2e-3
+    assert abs(integral - frac) < 4 * np.sqrt(frac * (1 - frac) / n) + 2e-3, (integral, frac)
+    if spec[1] == "diffuse" or spec[2].get("alpha", 1) <= 0.05 and theta < 60:
+        assert integral > 0.99
+    assert pval > significance, pval
+
+
+def _spec(type_name, alpha, **props):
+    if type_name == "twosided":
+        return ("twosided", "twosided", {}, ("diffuse", {"reflectance": 1.0}))
+    if type_name == "diffuse":
+        return ("diffuse", "diffuse", {"reflectance": 1.0}, None)
+    return (type_name, type_name, {**GGX, "alpha": alpha, **props}, None)
+
+
+FAST_CHI2 = [("diffuse", 0, 30.0), ("twosided", 0, 120.0), ("roughconductor", 0.3, 0.0),
+             ("roughconductor", 0.05, 45.0), ("roughconductor", 0.8, 75.0),
+             ("roughdielectric", 0.3, 40.0), ("roughdielectric", 0.05, 150.0),
+             ("roughdielectric", 0.8, 100.0)]
+
+
+@pytest.mark.parametrize("type_name,alpha,theta", FAST_CHI2)
+def test_sampling_follows_pdf(type_name, alpha, theta):
+    _check_follows_pdf(_spec(type_name, alpha), theta)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("alpha", [0.05, 0.3, 0.8])
+@pytest.mark.parametrize("theta", [0.0, 30.0, 60.0, 80.0, 86.0, 120.0, 175.0])
+@pytest.mark.parametrize("type_name", ["roughconductor", "roughdielectric", "twosided_rough"])
+def test_sampling_follows_pdf_grid(type_name, alpha, theta):
+    if type_name == "twosided_rough":
+        spec = ("twosided", "twosided", {}, ("roughconductor", {**GGX, "alpha": alpha}))
+    else:
+        spec = _spec(type_name, alpha, **({"int_ior": 1.7} if type_name[-1] == "c" else {}))
+    _check_follows_pdf(spec, theta, n=400_000, seed=int(theta * 10 + alpha * 100),
+                       significance=1e-4, sub_phi=64 if 60 < theta < 120 else 16)
+
+
+def test_chi2_has_power():
+    """A sampler that is off (alpha 0.3 samples judged against the alpha 0.4 pdf) fails."""
+    wi = _polar(40.0)
+    mats, s = _sample_batch(_spec("roughconductor", 0.3), wi, 100_000, 5)
+    other = _table(_spec("roughconductor", 0.4))
+
+    pval, _ = sphere_fit_pvalue(_pdf_at(other, wi), np.asarray(s.wo), np.asarray(s.pdf) > 0)
+    assert pval < 1e-6
+
+
+@pytest.mark.parametrize("spec", [s for s in SPECS if s[0] not in DELTA],
+                         ids=[s[0] for s in SPECS if s[0] not in DELTA])
+def test_weight_is_eval_over_pdf(spec):
+    n = 1000
+    rng = np.random.default_rng(7)
+    wi = jnp.asarray(_unit(n, 8))
+    mats, mid = _table(spec), jnp.zeros(n, jnp.int32)
+    s = SAMPLE(mats, mid, wi, jnp.asarray(rng.random(n, np.float32)),
+               jnp.asarray(rng.random((2, n), np.float32)))
+    f, p = (np.asarray(x) for x in EVAL_PDF(mats, mid, wi, s.wo))
+    valid = np.asarray(s.pdf) > 0
+    assert valid.sum() > n // 4 and not np.any(np.asarray(s.delta))
+    assert np.all(np.asarray(s.weight)[:, ~valid] == 0)
+    np.testing.assert_allclose(np.asarray(s.pdf)[valid], p[valid], rtol=2e-3)
+    np.testing.assert_allclose(np.asarray(s.weight)[:, valid], f[:, valid] / p[valid], rtol=2e-3)
+
+
+# ------------------------------------------------------------------ energy (white furnace)
+
+def _mitsuba_albedo(spec, wi, n, seed):
+    b, ctx, rng = _mitsuba(spec), mi.BSDFContext(), np.random.default_rng(seed)
+    u = rng.random((3, n))
+    si = _si(wi)
+    w = np.array([b.sample(ctx, si, u[0, i], mi.Point2f(u[1, i], u[2, i]))[1][0]
+                  for i in range(n)])
+    return w.mean(), w.std() / np.sqrt(n)
+
+
+FURNACE = [("roughconductor", 0.3, 10.0), ("roughconductor", 0.8, 70.0),
+           ("roughdielectric", 0.3, 30.0), ("roughdielectric", 0.8, 140.0),
+           ("twosided", 0, 130.0), ("diffuse", 0, 60.0)]
+
+
+@pytest.mark.parametrize("type_name,alpha,theta", FURNACE)
+def test_white_furnace(type_name, alpha, theta):
+    """E[weight] of white BSDFs: ≤ 1 (energy; the dielectric's radiance weight is made a flux
+    weight by the η² it carries), and equal to Mitsuba 3's own estimate."""
+    spec = _spec(type_name, alpha)
+    wi = _polar(theta)
+    n = 100_000
+    _, s = _sample_batch(spec, wi, n, 11)
+    w = np.asarray(s.weight)[0]
+    wo_z = np.asarray(s.wo)[2]
+    if type_name == "roughdielectric":
+        eta = 1.5046 / 1.000277
+        eta_it = eta if wi[2] > 0 else 1 / eta
+        flux = np.where(wo_z * wi[2] < 0, w * eta_it ** 2, w)
+    else:
+        flux = w
+    assert flux.mean() <= 1.0 + 4 * flux.std() / np.sqrt(n)
+    if type_name in ("diffuse", "twosided"):
+        assert np.all(w == 1.0)
+        return
+    m_ref, se_ref = _mitsuba_albedo(spec, wi, 20_000, 12)
+    se = w.std() / np.sqrt(n)
+    assert abs(w.mean() - m_ref) < 4 * np.hypot(se, se_ref), (w.mean(), m_ref)
+    # single-scattering GGX loses energy, more at high roughness, but never most of it
+    assert 0.5 < flux.mean() < 1.0
+
+
+# ------------------------------------------------------------------ robustness
+
+def test_outputs_finite_in_degenerate_configurations():
+    dirs = [np.array(v, np.float32) for v in
+            ([0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 1e-7], [0.6, 0.8, -1e-7], [0, 0, 0])]
+    dirs += [_polar(t, p) for t in (0.001, 45, 89.999, 90, 90.001, 179.999) for p in (0, 77)]
+    pairs = [(a, b) for a in dirs for b in dirs]
+    wi = np.stack([a for a, _ in pairs], 1)
+    wo = np.stack([b for _, b in pairs], 1)
+    n = wi.shape[1]
+    specs = ALL_SPECS
+    mats = bsdf.pack_materials([_material(s) for s in specs])
+    rng = np.random.default_rng(0)
+    for mid in range(len(specs)):
+        m = jnp.full(n, mid, jnp.int32)
+        f, p = EVAL_PDF(mats, m, jnp.asarray(wi), jnp.asarray(wo))
+        for u0 in (0.0, 0.5, 0.999999):
+            s = SAMPLE(mats, m, jnp.asarray(wi), jnp.full(n, u0, jnp.float32),
+                       jnp.asarray(rng.random((2, n), np.float32)))
+            for arr in (f, p, *s[:3]):
+                assert np.all(np.isfinite(np.asarray(arr))), specs[mid][0]
+            assert np.all(np.asarray(s.pdf) >= 0) and np.all(np.asarray(s.weight) >= 0)
+        assert np.all(np.asarray(p) >= 0) and np.all(np.asarray(f) >= 0)
+
+
+def test_mixed_table_selects_per_item():
+    """A batch mixing every material equals batches of one material each."""
+    mats = bsdf.pack_materials([_material(s) for s in ALL_SPECS])
+    k = len(ALL_SPECS)
+    n = 50 * k
+    wi, wo = jnp.asarray(_unit(n, 20)), jnp.asarray(_unit(n, 21))
+    mid = jnp.asarray(np.arange(n) % k, jnp.int32)
+    rng = np.random.default_rng(22)
+    ul, ud = jnp.asarray(rng.random(n, np.float32)), jnp.asarray(rng.random((2, n), np.float32))
+    f, p = EVAL_PDF(mats, mid, wi, wo)
+    s = SAMPLE(mats, mid, wi, ul, ud)
+    for j, spec in enumerate(ALL_SPECS):
+        sel = np.flatnonzero(np.arange(n) % k == j)
+        single, zero = _table(spec), jnp.zeros(sel.size, jnp.int32)
+        f1, p1 = EVAL_PDF(single, zero, wi[:, sel], wo[:, sel])
+        s1 = SAMPLE(single, zero, wi[:, sel], ul[sel], ud[:, sel])
+        # equal up to float32 rounding (XLA fuses the two batch shapes differently)
+        np.testing.assert_allclose(np.asarray(f)[:, sel], np.asarray(f1), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(p)[sel], np.asarray(p1), rtol=1e-5, atol=1e-7)
+        for a, b in zip(s, s1):
+            np.testing.assert_allclose(np.asarray(a)[..., sel], np.asarray(b), rtol=1e-5,
+                                       atol=1e-6)

@@ -1,0 +1,65 @@
+"""The command line: outputs, stats contract, and one clear message for each kind of bad input."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxppg import cli, io
+
+STATS_KEYS = {"scene", "integrator", "spp", "width", "height", "compile_seconds",
+              "render_seconds", "paths_per_second", "device"}
+
+
+def test_render_writes_exr_png_and_stats(tmp_path):
+    out, stats = tmp_path / "box.exr", tmp_path / "stats.json"
+    assert cli.main(["render", "--spp", "4", "--set", "res=16", "--out", str(out),
+                     "--stats", str(stats)]) == 0
+    image = io.read_exr(out)
+    assert image.shape == (16, 16, 3) and np.all(np.isfinite(image)) and image.mean() > 0
+    assert (tmp_path / "box.png").stat().st_size > 0
+    data = json.loads(stats.read_text())
+    assert STATS_KEYS <= set(data)
+    assert (data["spp"], data["width"], data["height"], data["integrator"]) == (4, 16, 16, "path")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.exr", "box.png", "stats.json"]
+
+
+def test_same_seed_same_image_other_seed_other_image(tmp_path):
+    paths = [tmp_path / f"{name}.exr" for name in ("a", "b", "c")]
+    for path, seed in zip(paths, ("7", "7", "8")):
+        assert cli.main(["render", "--spp", "2", "--set", "res=8", "--seed", seed, "--out", str(path)]) == 0
+    a, b, c = (io.read_exr(p) for p in paths)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["render", "--spp", "0"], "--spp 0"),
+    (["render", "--bogus"], "--bogus"),
+    (["render", "--nee", "sometimes"], "--nee"),
+    (["render", "--nee", "kickstart"], "kickstart"),
+    (["render", "--integrator", "ppg"], "ppg"),
+    (["render", "--set", "res"], "NAME=VALUE"),
+    (["render", "--set", "sTreeThreshold=4000"], "sTreeThreshold"),
+    (["render", "--out", "image.png"], ".exr"),
+    (["render", "--spp", "1", "--time", "3"], "--time"),
+    (["render", "missing-scene.xml"], "missing-scene.xml"),
+    (["render", "--set", "no_such_default=3"], "no_such_default"),
+    (["render", "--out", "/no/such/folder/x.exr", "--spp", "1", "--set", "res=4"], "/no/such/folder"),
+])
+def test_bad_input_is_one_message(tmp_path, monkeypatch, capsys, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxppg: error:") and needle in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_scene_from_the_shell_has_no_traceback(tmp_path):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<scene version='3.0.0'><shape type='teapot'/></scene>")
+    run = subprocess.run([sys.executable, "-m", "jaxppg.cli", "render", str(bad)],
+                         capture_output=True, text=True, cwd=tmp_path)
+    assert run.returncode == 2
+    assert "Traceback" not in run.stderr and "bad.xml" in run.stderr and "teapot" in run.stderr

@@ -1,0 +1,105 @@
+"""The guided integrator: schedule, parameters, agreement with Mitsuba 3, learned α behaviour."""
+import numpy as np
+import pytest
+
+import jaxppg
+from estimates import block_means, bonferroni_z, z_scores
+from jaxppg.errors import JaxppgError
+from jaxppg.guiding import parameters, schedule
+from jaxppg.guiding.integrator import render_ppg
+from mitsuba_reference import mitsuba_render
+
+SCENES = jaxppg.api.BUNDLED_SCENES
+
+
+def test_schedule_doubles_and_the_final_iteration_holds_at_least_half():
+    # 64 passes: 1, 2, 4, 8, 16 leave 33, and 33 − 32 = 1 < 2·32, so the last takes all 33
+    assert schedule.passes_per_iteration(64, 1) == [1, 2, 4, 8, 16, 33]
+    # 16 spp at 4 spp/pass = 4 passes: 1 leaves 3 ≥ 2, then 2 would leave 1 < 4: take 3
+    assert schedule.passes_per_iteration(16, 4) == [1, 3]
+    assert schedule.passes_per_iteration(1, 1) == [1]
+    for budget in range(1, 3000, 7):
+        plan = schedule.passes_per_iteration(budget, 1)
+        assert sum(plan) == budget and 2 * plan[-1] >= budget
+        assert all(p == 2 ** k for k, p in enumerate(plan[:-1]))
+
+
+def test_automatic_stops_when_the_extrapolated_variance_grows():
+    # after iteration 1 (2 passes) with 13 passes left: σ² 1.0 → 13⁻¹ vs 1.5 → 15⁻¹ · 1.5
+    assert not schedule.stop_learning([1.5, 1.0], [1, 2], 13)
+    assert schedule.stop_learning([1.0, 1.0], [1, 2], 13)     # no improvement: 1/13 > 1/15
+
+
+def test_presets_and_reference_names():
+    paper, improved = parameters.resolve("paper"), parameters.resolve("improved")
+    assert (paper.sample_combination, paper.spatial_filter, paper.directional_filter,
+            paper.bsdf_sampling_fraction_loss, paper.s_tree_threshold, paper.spp_per_pass,
+            paper.d_tree_threshold) == ("automatic", "nearest", "nearest", "none", 12000, 4, 0.01)
+    assert (improved.sample_combination, improved.spatial_filter, improved.directional_filter,
+            improved.bsdf_sampling_fraction_loss, improved.s_tree_threshold, improved.spp_per_pass,
+            improved.d_tree_threshold) == ("inversevar", "stochastic", "box", "kl", 4000, 1, 0.01)
+    p = parameters.resolve("paper", {"sTreeThreshold": "3000", "maxDepth": "5"}, {"spatialFilter": "box"})
+    assert (p.s_tree_threshold, p.spatial_filter, p.sample_combination) == (3000.0, "box", "automatic")
+    for bad, needle in [({"spatialFilter": "gaussian"}, "spatialFilter"), ({"sppPerPass": "0"}, "sppPerPass"),
+                        ({"bsdfSamplingFraction": "1.5"}, "bsdfSamplingFraction"),
+                        ({"sTreeThreshold": "lots"}, "sTreeThreshold"), ({"nosuch": "1"}, "nosuch")]:
+        with pytest.raises(JaxppgError, match=needle):
+            parameters.resolve(None, bad)
+
+
+def guided(name, spp, nee="never", preset="improved", res=32, seed=0, **overrides):
+    scene = jaxppg.load_scene(SCENES / f"{name}.xml", res=str(res))
+    return render_ppg(scene, parameters.resolve(preset, overrides), spp=spp, nee=nee, seed=seed)
+
+
+def assert_matches_mitsuba(result, name, spp_ref, res=32):
+    ref, var_ref = mitsuba_render(SCENES / f"{name}.xml", spp_ref, res=res)
+    assert np.all(np.isfinite(result.image))
+    a, va = block_means(result.image, result.variance, 8)
+    b, vb = block_means(ref, var_ref, 8)
+    z = z_scores(a, va, b, vb)
+    assert np.max(np.abs(z)) < bonferroni_z(z.size), np.round(z, 1)
+    se = np.sqrt(result.variance.sum() + var_ref.sum()) / ref.size
+    z_mean = (result.image.mean() - ref.mean()) / se
+    assert abs(z_mean) < 4.5, (result.image.mean(), ref.mean(), se)
+    assert abs(result.image.mean() / ref.mean() - 1) < 0.02
+
+
+@pytest.mark.parametrize("preset,nee", [("improved", "never"), ("paper", "always")])
+def test_guided_cornell_box_matches_mitsuba(preset, nee):
+    result = guided("cornell-box", 256, nee=nee, preset=preset)
+    assert sum(it["spp"] for it in result.stats["iterations"]) == 256
+    assert_matches_mitsuba(result, "cornell-box", 1024)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["cornell-box-small-light", "cornell-box-glass", "cornell-box-metal", "material-spheres"])
+@pytest.mark.parametrize("preset,nee", [("improved", "never"), ("improved", "kickstart"), ("paper", "always")])
+def test_guided_bundled_scenes_match_mitsuba(name, preset, nee):
+    assert_matches_mitsuba(guided(name, 1024, nee=nee, preset=preset), name, 4096)
+
+
+def mean_learned_alpha(result):
+    trained = [it["mean_bsdf_fraction"] for it in result.stats["iterations"][1:-1]]
+    return trained[-1]
+
+
+def test_learned_alpha_rises_on_near_specular_metal_under_a_large_light():
+    assert mean_learned_alpha(guided("cornell-box-metal", 64, nee="never")) > 0.6
+
+
+def test_learned_alpha_falls_on_diffuse_box_with_a_small_light_and_no_nee():
+    assert mean_learned_alpha(guided("cornell-box-small-light", 64, nee="never")) < 0.4
+
+
+def test_huge_radiance_and_tiny_light_stay_finite(tmp_path):
+    text = (SCENES / "cornell-box-small-light.xml").read_text()
+    text = text.replace('<scale x="0.04" y="0.04" z="0.04"/>', '<scale x="0.0005" y="0.0005" z="0.0005"/>')
+    text = text.replace('value="502.0, 381.9, 184.4"', 'value="3e9, 2e9, 1e9"')
+    path = tmp_path / "tiny.xml"
+    path.write_text(text)
+    scene = jaxppg.load_scene(path, res="16")
+    result = render_ppg(scene, parameters.resolve("improved"), spp=16, nee="never")
+    assert np.all(np.isfinite(result.image)) and np.all(np.isfinite(result.variance))
+    for leaf in (result.tree.sampling.sums, result.tree.payload[0]):
+        assert np.all(np.isfinite(np.asarray(leaf)))

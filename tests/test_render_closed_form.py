@@ -1,0 +1,132 @@
+"""The path tracer against closed forms: a white furnace and a plane under a rectangular light."""
+import numpy as np
+import pytest
+
+from estimates import block_means, bonferroni_z, load, render_with_variance, z_scores
+
+FURNACE = """<scene version="3.0.0">
+  <default name="max_depth" value="-1"/>
+  <default name="hide" value="false"/>
+  <integrator type="path">
+    <integer name="max_depth" value="$max_depth"/>
+    <boolean name="hide_emitters" value="$hide"/>
+  </integrator>
+  <sensor type="perspective">
+    <float name="fov" value="90"/>
+    <transform name="to_world"><lookat origin="0.1, 0.2, 0.3" target="1, 0.4, -1" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="12"/>
+      <rfilter type="box"/></film>
+  </sensor>
+  <shape type="cube">
+    <boolean name="flip_normals" value="true"/>
+    <bsdf type="diffuse"><float name="reflectance" value="{albedo}"/></bsdf>
+    <emitter type="area"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>
+  </shape>
+</scene>"""
+
+ALBEDO, LE = 0.6, 0.5
+
+
+def furnace_radiance(max_depth, hide_emitters=False):
+    """L = Le Σ_{k=k0}^{D-1} a^k: the k-th term is light reflected k times (k0 = 1 when the
+    directly seen emission is hidden); D = ∞ gives Le / (1 - a)."""
+    first = 1 if hide_emitters else 0
+    if max_depth < 0:
+        return LE * ALBEDO ** first / (1 - ALBEDO)
+    return LE * sum(ALBEDO ** k for k in range(first, max_depth))
+
+
+@pytest.mark.parametrize("nee", ["always", "never"])
+@pytest.mark.parametrize("max_depth,hide", [(-1, False), (1, False), (3, False), (4, True)])
+def test_white_furnace(tmp_path, nee, max_depth, hide):
+    scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, max_depth=str(max_depth),
+                 hide=str(hide).lower())
+    spp = 64
+    image, var, _ = render_with_variance(scene, spp, nee=nee, seed=3)
+    expected = furnace_radiance(max_depth, hide)
+    assert np.all(np.isfinite(image))
+    # the whole image's mean: one z-test with the pooled variance
+    z_mean = z_scores(image.mean(), var.sum() / image.size ** 2, expected)
+    assert abs(z_mean) < 5, (image.mean(), expected)
+    # every 4×4 block (per-pixel z-scores are skewed at this spp: Russian roulette makes a
+    # path's value rare-and-large, so an unlucky pixel has a low mean *and* a low variance)
+    blocks, block_var = block_means(image, var, 4)
+    z = z_scores(blocks, block_var, expected)
+    assert np.max(np.abs(z)) < bonferroni_z(z.size), (blocks.min(), blocks.max(), expected)
+    # the bound must be tight enough to see a 2% error (a lost cosine or pdf factor is far more)
+    assert np.sqrt(var.sum()) / image.size < 0.02 * expected / 5
+
+
+PLANE = """<scene version="3.0.0">
+  <integrator type="path"><integer name="max_depth" value="2"/></integrator>
+  <sensor type="perspective">
+    <float name="fov" value="{fov}"/>
+    <transform name="to_world"><lookat origin="{cam}" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="{res}"/><integer name="height" value="{res}"/>
+      <rfilter type="box"/></film>
+  </sensor>
+  <shape type="rectangle">
+    <transform name="to_world"><scale value="10"/><rotate x="1" angle="-90"/></transform>
+    <bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf>
+  </shape>
+  <shape type="rectangle">
+    <transform name="to_world"><scale x="{hx}" y="{hz}" z="1"/><rotate x="1" angle="90"/>
+      <translate y="{h}"/></transform>
+    <emitter type="area"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>
+  </shape>
+</scene>"""
+
+
+def corner_form_factor(a, b, h):
+    """Form factor from a floor point to the parallel rectangle [0, a] × [0, b] at height h
+    (the point under a corner): (1/2π)[A/√(1+A²) atan(B/√(1+A²)) + B/√(1+B²) atan(A/√(1+B²))],
+    A = a/h, B = b/h. It is odd in a and in b, so signed extents add up rectangles."""
+    A, B = a / h, b / h
+    sa, sb = np.sqrt(1 + A * A), np.sqrt(1 + B * B)
+    return (A / sa * np.arctan(B / sa) + B / sb * np.arctan(A / sb)) / (2 * np.pi)
+
+
+def rectangle_form_factor(x, z, hx, hz, h):
+    """Form factor from floor point (x, z) to the rectangle [-hx, hx] × [-hz, hz] at height h."""
+    f = corner_form_factor
+    return (f(hx - x, hz - z, h) - f(-hx - x, hz - z, h) - f(hx - x, -hz - z, h)
+            + f(-hx - x, -hz - z, h))
+
+
+def camera_floor_points(origin, fov_deg, res, sub=8):
+    """Floor (y = 0) points seen through each of ``sub²`` positions in every pixel."""
+    origin = np.asarray(origin, np.float64)
+    forward = -origin / np.linalg.norm(origin)
+    left = np.cross([0.0, 1.0, 0.0], forward)
+    left /= np.linalg.norm(left)
+    up = np.cross(forward, left)
+    t = np.tan(np.radians(fov_deg) / 2)
+    offsets = (np.arange(res * sub) + 0.5) / (res * sub)
+    sx, sy = np.meshgrid(offsets, offsets)
+    d = (-(2 * sx - 1) * t)[..., None] * left + (-(2 * sy - 1) * t)[..., None] * up + forward
+    s = -origin[1] / d[..., 1]
+    p = origin + s[..., None] * d
+    return p[..., 0].reshape(res, sub, res, sub), p[..., 2].reshape(res, sub, res, sub)
+
+
+@pytest.mark.parametrize("nee", ["always", "never"])
+def test_plane_under_rectangular_light(tmp_path, nee):
+    rho, le, h, hx, hz = 0.8, 4.0, 1.0, 0.5, 0.3
+    cam, fov, res = (0.0, 0.7, 1.4), 40.0, 16
+    scene = load(PLANE.format(fov=fov, cam=", ".join(map(str, cam)), res=res, rho=rho, hx=hx,
+                              hz=hz, h=h, le=le), tmp_path)
+    # L = ρ/π · E = ρ/π · π Le F = ρ Le F, averaged over each pixel's footprint
+    x, z = camera_floor_points(cam, fov, res)
+    expected = (rho * le * rectangle_form_factor(x, z, hx, hz, h)).mean(axis=(1, 3))
+    spp = 256 if nee == "always" else 2048
+    image, var, _ = render_with_variance(scene, spp, nee=nee, seed=1)
+    lum, lum_var = image.mean(axis=2), var.mean(axis=2)
+    assert np.allclose(image[..., 0], image[..., 2])
+    # 4×4-pixel blocks: far from the light a BSDF-sampled pixel sees it only a few times
+    blocks, block_var = block_means(lum[..., None], lum_var[..., None], 4)
+    expected_blocks = block_means(expected[..., None], np.zeros_like(expected)[..., None], 4)[0]
+    z = z_scores(blocks, block_var, expected_blocks)
+    assert np.max(np.abs(z)) < bonferroni_z(z.size), np.round(z[..., 0], 1)
+    z_mean = z_scores(lum.mean(), lum_var.sum() / lum.size ** 2, expected.mean())
+    assert abs(z_mean) < 5
+    assert np.sqrt(lum_var.sum()) / lum.size < 0.03 * expected.mean() / 5

@@ -1,0 +1,589 @@
+"""The Mitsuba 3 XML loader: geometry and camera against Mitsuba 3 itself, transforms against
+hand-computed matrices, parameters, defaults, and one test per kind of bad input."""
+import math
+import struct
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxppg.errors import SceneError
+from jaxppg.scene import load_description
+
+SENSOR = """<sensor type="perspective" id="cam">
+    <float name="fov" value="45"/>
+    <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="24"/>
+        <rfilter type="box"/></film>
+</sensor>"""
+
+
+def write_scene(tmp_path, body, sensor=SENSOR, name="scene.xml"):
+    path = tmp_path / name
+    path.write_text(f'<scene version="3.0.0">\n{sensor}\n{body}\n</scene>\n')
+    return path
+
+
+def line_of(path, marker):
+    """1-based line of the first line of ``path`` that contains ``marker``."""
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if marker in line:
+            return number
+    raise AssertionError(marker)
+
+
+def expect_error(path, marker, *fragments, **defaults):
+    """Loading fails with a SceneError naming ``file:line`` of ``marker`` and ``fragments``."""
+    with pytest.raises(SceneError) as info:
+        load_description(path, **defaults)
+    message = str(info.value)
+    assert f"{path.name}:{line_of(path, marker)}:" in message, message
+    for fragment in fragments:
+        assert fragment in message, message
+    return message
+
+
+def load_quiet(path, **defaults):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return load_description(path, **defaults)
+
+
+# --- mesh files written by the tests ----------------------------------------------------
+
+# A bent strip: a quad (two triangles) and a triangle, not coplanar, no normals.
+OBJ_PLAIN = """v 0 0 0
+v 1 0 0
+v 1 1 0.4
+v 0 1 0
+v 0.5 2 0.9
+f 1 2 3 4
+f 4 3 5
+"""
+
+# The same strip with normals and texture coordinates (a uv seam splits vertex 3).
+OBJ_NORMALS = """v 0 0 0
+v 1 0 0
+v 1 1 0.4
+v 0 1 0
+v 0.5 2 0.9
+vt 0 0
+vt 1 0
+vt 0.5 1
+vn 0 0 1
+vn 0.3 -0.2 0.9
+vn -0.2 0.1 1
+f 1/1/1 2/2/2 3/3/3
+f 1/1/1 3/3/3 4/1/1
+f 4/1/3 3/2/2 5/3/2
+"""
+
+
+def ply_text(with_normals):
+    verts = [(0, 0, 0, 0, 0, 1), (1, 0, 0, 0.2, 0, 1), (1, 1, 0.5, 0, 0.3, 1), (0, 1, 0, 0, 0, 1),
+             (0.5, 2, -0.3, -0.3, 0.1, 1)]
+    props = "".join(f"property float {c}\n" for c in ("x y z nx ny nz" if with_normals else
+                                                         "x y z").split())
+    body = "".join(" ".join(str(x) for x in v[:6 if with_normals else 3]) + "\n" for v in verts)
+    return (f"ply\nformat ascii 1.0\nelement vertex 5\n{props}element face 3\n"
+            f"property list uchar int vertex_indices\nend_header\n{body}3 0 1 2\n3 0 2 3\n3 3 2 4\n")
+
+
+def write_binary_ply(path, positions, faces):
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(positions)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    data = b"".join(struct.pack("<3f", *p) for p in positions)
+    data += b"".join(struct.pack("<B3i", 3, *f) for f in faces)
+    path.write_bytes(header.encode() + data)
+
+
+# --- against Mitsuba 3 ------------------------------------------------------------------
+
+CROSS_SCENE = """
+<bsdf type="diffuse" id="grey"/>
+<shape type="obj" id="plain">
+    <string name="filename" value="plain.obj"/>
+    <transform name="to_world">
+        <scale x="1.5" y="0.5" z="2"/><rotate x="0.6" y="0" z="0.8" angle="30"/>
+        <translate x="-10" y="0" z="0"/>
+    </transform>
+    <ref id="grey"/>
+</shape>
+<shape type="obj" id="normals">
+    <string name="filename" value="normals.obj"/>
+    <transform name="to_world"><scale x="2" y="1" z="0.5"/><translate x="-3"/></transform>
+</shape>
+<shape type="obj" id="faceted">
+    <string name="filename" value="plain.obj"/>
+    <boolean name="face_normals" value="true"/>
+    <transform name="to_world"><rotate y="1" angle="-40"/><translate y="-4"/></transform>
+</shape>
+<shape type="ply" id="plynormals">
+    <string name="filename" value="normals.ply"/>
+    <boolean name="flip_normals" value="true"/>
+    <transform name="to_world"><scale value="1 3 1"/><translate x="3" y="0"/></transform>
+</shape>
+<shape type="ply" id="plysmooth">
+    <string name="filename" value="smooth.ply"/>
+    <transform name="to_world"><rotate z="1" angle="15"/><translate x="6"/></transform>
+</shape>
+<shape type="cube" id="box">
+    <boolean name="flip_normals" value="true"/>
+    <transform name="to_world">
+        <scale x="0.5" y="1" z="0.25"/><rotate x="1" angle="20"/><translate y="5"/>
+    </transform>
+</shape>
+<shape type="cube" id="mirrored">
+    <transform name="to_world"><scale x="-0.5" y="0.7" z="0.3"/><translate y="-8"/></transform>
+</shape>
+<shape type="rectangle" id="rect">
+    <transform name="to_world">
+        <matrix value="0.8 0 0.3 -3  0 1 0 5  0.2 0 -1.2 0  0 0 0 1"/>
+    </transform>
+    <emitter type="area"><rgb name="radiance" value="1, 2, 3"/></emitter>
+</shape>
+<shape type="rectangle" id="rectflip">
+    <boolean name="flip_normals" value="true"/>
+    <transform name="to_world"><lookat origin="-10, 5, 0" target="-9, 6, 1" up="0, 0, 1"/></transform>
+</shape>
+"""
+
+
+def write_cross_scene(tmp_path, sensor):
+    (tmp_path / "plain.obj").write_text(OBJ_PLAIN)
+    (tmp_path / "normals.obj").write_text(OBJ_NORMALS)
+    (tmp_path / "normals.ply").write_text(ply_text(True))
+    (tmp_path / "smooth.ply").write_text(ply_text(False))
+    return write_scene(tmp_path, CROSS_SCENE, sensor=sensor)
+
+
+@pytest.fixture(scope="module")
+def mi():
+    mitsuba = pytest.importorskip("mitsuba")
+    mitsuba.set_variant("scalar_rgb")
+    return mitsuba
+
+
+def assert_geometry_matches_mitsuba(mi, path):
+    """Every triangle lies on Mitsuba's surface with Mitsuba's geometric and shading normal.
+
+    For each triangle a ray is shot at its centroid from a distance δ = 0.01 √area along our
+    geometric normal; Mitsuba must hit at t = δ with ``si.n`` = our normal and
+    ``si.sh_frame.n`` = our interpolated shading normal (flip_normals, face_normals,
+    file normals through the inverse transpose and recomputed smooth normals all included).
+    Where another surface is in the way (coincident faces), each Mitsuba shape is tried alone.
+    Triangle count and total area must match too.
+    """
+    d = load_quiet(path)
+    scene = mi.load_file(str(path), optimize=False)     # no merging of shapes
+    assert len(d.p0) == sum(sh.face_count() if sh.is_mesh() else 2 for sh in scene.shapes())
+    p0, p1, p2 = (x.astype(np.float64) for x in (d.p0, d.p1, d.p2))
+    cross = np.cross(p1 - p0, p2 - p0)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    assert area.sum() == pytest.approx(sum(sh.surface_area() for sh in scene.shapes()), rel=1e-5)
+    ng = cross / (2 * area[:, None])
+    ns = (d.n0 + d.n1 + d.n2).astype(np.float64)
+    ns /= np.linalg.norm(ns, axis=1, keepdims=True)
+    centroid = (p0 + p1 + p2) / 3
+
+    def error(si, n, s, delta):
+        if not si.is_valid() or abs(si.t - delta) > 1e-2 * delta + 1e-6:
+            return np.inf
+        return max(np.abs(np.array(si.n) - n).max(), np.abs(np.array(si.sh_frame.n) - s).max())
+
+    alone = [mi.load_dict({"type": "scene", "shape": shape}) for shape in scene.shapes()]
+    worst = 0.0
+    for c, n, s, delta in zip(centroid, ng, ns, 1e-2 * np.sqrt(area)):
+        ray = mi.Ray3f(mi.Point3f(*(c + delta * n)), mi.Vector3f(*(-n)))
+        e = error(scene.ray_intersect(ray), n, s, delta)
+        if e > 1e-4:
+            e = min(error(one.ray_intersect(ray), n, s, delta) for one in alone)
+        worst = max(worst, e)
+    assert worst < 1e-4
+    return d
+
+
+def test_geometry_matches_mitsuba(tmp_path, mi):
+    d = assert_geometry_matches_mitsuba(mi, write_cross_scene(tmp_path, SENSOR))
+    assert d.emitter.max() == 0 and (d.emitter == 0).sum() == 2
+    np.testing.assert_allclose(d.area_radiance, [[1, 2, 3]])
+
+
+BUNDLED = sorted((Path(__file__).parent.parent / "scenes").glob("*.xml"))
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.name for p in BUNDLED])
+def test_bundled_scene_matches_mitsuba(mi, path):
+    d = assert_geometry_matches_mitsuba(mi, path)
+    params = mi.traverse(mi.load_file(str(path)))
+    sensor = next(k[:-len(".x_fov")] for k in params.keys() if k.endswith(".x_fov"))
+    assert d.camera.fov_x_degrees == pytest.approx(params[sensor + ".x_fov"], rel=1e-5)
+    np.testing.assert_allclose(d.camera.to_world, np.array(params[sensor + ".to_world"].matrix),
+                               atol=1e-6)
+    assert [d.camera.width, d.camera.height] == list(params[sensor + ".film.size"])
+
+
+def test_shading_normals_are_unit(tmp_path):
+    d = load_quiet(write_cross_scene(tmp_path, SENSOR))
+    for n in (d.n0, d.n1, d.n2):
+        np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-6)
+
+
+@pytest.mark.parametrize("axis, width, height", [("x", 40, 30), ("y", 40, 30), ("diagonal", 30, 40),
+                                                  ("smaller", 30, 40), ("larger", 40, 30),
+                                                  (None, 40, 30)])
+def test_camera_matches_mitsuba(tmp_path, mi, axis, width, height):
+    fov = "" if axis is None else (f'<float name="fov" value="33"/>'
+                                   f'<string name="fov_axis" value="{axis}"/>')
+    sensor = f"""<sensor type="perspective" id="cam">{fov}
+        <transform name="to_world">
+            <lookat origin="1, 2, 3" target="0.5, -1, 0" up="0.1, 1, 0"/>
+            <translate x="0.5"/>
+        </transform>
+        <film type="hdrfilm"><integer name="width" value="{width}"/>
+            <integer name="height" value="{height}"/><rfilter type="box"/></film>
+    </sensor>"""
+    path = write_scene(tmp_path, '<shape type="cube"/>', sensor=sensor)
+    d = load_quiet(path)
+    params = mi.traverse(mi.load_file(str(path)))
+    assert d.camera.fov_x_degrees == pytest.approx(params["cam.x_fov"], rel=1e-5)
+    np.testing.assert_allclose(d.camera.to_world, np.array(params["cam.to_world"].matrix), atol=1e-6)
+    assert (d.camera.width, d.camera.height) == (width, height)
+
+
+# --- transforms by hand -----------------------------------------------------------------
+
+def rect_scene(tmp_path, ops, extra=""):
+    return write_scene(tmp_path, f'<shape type="rectangle">{extra}<transform name="to_world">'
+                                 f'{ops}</transform></shape>')
+
+
+def corners(d):
+    """The rectangle's world corners as a set of rounded tuples."""
+    pts = np.concatenate([d.p0, d.p1, d.p2])
+    return {tuple(np.round(p, 5) + 0.0) for p in pts}
+
+
+def test_transforms_compose_in_document_order(tmp_path):
+    # translate(1,0,0), then rotate 90° about z ((x, y) -> (-y, x)), then scale 2.
+    d = load_quiet(rect_scene(tmp_path, '<translate x="1"/><rotate z="1" angle="90"/>'
+                                        '<scale value="2"/>'))
+    expected = set()
+    for x, y in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+        tx, ty = x + 1, y
+        expected.add((2.0 * -ty + 0.0, 2.0 * tx, 0.0))
+    assert corners(d) == expected
+    np.testing.assert_allclose(d.n0, np.tile([0, 0, 1], (2, 1)), atol=1e-7)
+
+
+def test_rotate_x_and_value_forms(tmp_path):
+    # Rx(90°): (x, y, z) -> (x, -z, y); the normal +z becomes -y.
+    for op in ('<rotate x="1" angle="90"/>', '<rotate value="1, 0, 0" angle="90"/>'):
+        d = load_quiet(rect_scene(tmp_path, op))
+        assert corners(d) == {(x, 0.0, y) for x in (-1.0, 1.0) for y in (-1.0, 1.0)}
+        np.testing.assert_allclose(d.n1, np.tile([0, -1, 0], (2, 1)), atol=1e-7)
+
+
+def test_rotate_axis_is_not_normalised(tmp_path):
+    # Rodrigues with a = (1, 1, 0), θ = 90°: R = [a]x + a aᵀ = [[1, 1, 1], [1, 1, -1], [-1, 1, 0]],
+    # which is what Mitsuba 3 builds too (it does not normalise the axis).
+    with pytest.warns(UserWarning, match="not unit length"):
+        d = load_description(rect_scene(tmp_path, '<rotate x="1" y="1" angle="90"/>'))
+    assert corners(d) == {(x + y, x + y, y - x) for x in (-1.0, 1.0) for y in (-1.0, 1.0)}
+
+
+def test_matrix_is_row_major_and_scale_forms(tmp_path):
+    # rows: x' = z + 5, y' = x, z' = y
+    d = load_quiet(rect_scene(tmp_path, '<matrix value="0 0 1 5  1 0 0 0  0 1 0 0  0 0 0 1"/>'))
+    assert corners(d) == {(5.0, x, y) for x in (-1.0, 1.0) for y in (-1.0, 1.0)}
+    d = load_quiet(rect_scene(tmp_path, '<scale x="3"/><translate value="0 1 2"/>'))
+    assert corners(d) == {(3.0 * x, y + 1.0, 2.0) for x in (-1, 1) for y in (-1, 1)}
+
+
+def test_lookat_by_hand(tmp_path):
+    sensor = SENSOR.replace('<film', '<transform name="to_world"><lookat origin="0, 0, 5" '
+                                     'target="0, 0, 0" up="0, 1, 0"/></transform><film')
+    d = load_quiet(write_scene(tmp_path, "", sensor=sensor))
+    # dir = (0,0,-1); left = up × dir = (-1,0,0); up' = dir × left = (0,1,0)
+    expected = np.array([[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 5], [0, 0, 0, 1]], float)
+    np.testing.assert_allclose(d.camera.to_world, expected, atol=1e-12)
+
+
+def test_normals_use_inverse_transpose(tmp_path):
+    (tmp_path / "tilt.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 -1\nvn 0 1 1\nf 1//1 2//1 3//1\n")
+    d = load_quiet(write_scene(tmp_path, '<shape type="obj"><string name="filename" '
+                                         'value="tilt.obj"/><transform name="to_world">'
+                                         '<scale y="2"/></transform></shape>'))
+    # M = diag(1, 2, 1): n -> M^-T n = (0, 1/2, 1), normalised.
+    np.testing.assert_allclose(d.n0[0], np.array([0, 0.5, 1]) / math.sqrt(1.25), atol=1e-6)
+
+
+def test_flip_normals_reverses_winding(tmp_path):
+    d = load_quiet(rect_scene(tmp_path, "", extra='<boolean name="flip_normals" value="true"/>'))
+    ng = np.cross(d.p1 - d.p0, d.p2 - d.p0)
+    assert np.all(ng[:, 2] < 0)
+    np.testing.assert_allclose(d.n2, np.tile([0, 0, -1], (2, 1)))
+
+
+def test_cube_is_outward(tmp_path):
+    d = load_quiet(write_scene(tmp_path, '<shape type="cube"/>'))
+    assert len(d.p0) == 12
+    assert np.abs(np.concatenate([d.p0, d.p1, d.p2])).max() == 1
+    centroid = (d.p0 + d.p1 + d.p2) / 3
+    ng = np.cross(d.p1 - d.p0, d.p2 - d.p0)
+    assert np.all(np.einsum("ij,ij->i", ng, centroid) > 0)
+    np.testing.assert_allclose(d.n0, ng / np.linalg.norm(ng, axis=1, keepdims=True), atol=1e-7)
+
+
+def test_smooth_normals_are_angle_weighted(tmp_path):
+    # Vertex 0 of a corner of a cube: three right-angle faces, normals ±x, ±y, ±z -> (1,1,1)/√3
+    # regardless of how many triangles each face is split into (the angle weights sum to π/2).
+    obj = """v 0 0 0
+v -1 0 0
+v 0 -1 0
+v 0 0 -1
+v -1 -1 0
+f 1 5 3
+f 1 2 5
+f 1 3 4
+f 1 4 2
+"""
+    (tmp_path / "corner.obj").write_text(obj)
+    d = load_quiet(write_scene(tmp_path, '<shape type="obj"><string name="filename" '
+                                         'value="corner.obj"/></shape>'))
+    np.testing.assert_allclose(d.n0, np.tile([1, 1, 1], (4, 1)) / math.sqrt(3), atol=1e-6)
+
+
+def test_binary_ply(tmp_path):
+    write_binary_ply(tmp_path / "t.ply", [(0, 0, 0), (2, 0, 0), (0, 3, 0)], [(0, 1, 2)])
+    d = load_quiet(write_scene(tmp_path, '<shape type="ply"><string name="filename" '
+                                         'value="t.ply"/></shape>'))
+    np.testing.assert_allclose(d.p1, [[2, 0, 0]])
+    np.testing.assert_allclose(d.n0, [[0, 0, 1]])
+
+
+# --- parameters, materials, emitters, settings -------------------------------------------
+
+PARAM_SCENE = """<default name="spp" value="16"/>
+<default name="res" value="20"/>
+<default name="resolution_x" value="7"/>
+<integrator type="path"><integer name="max_depth" value="3"/></integrator>
+"""
+PARAM_SENSOR = """<sensor type="perspective"><float name="fov" value="45"/>
+    <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+    <film type="hdrfilm"><integer name="width" value="$resolution_x"/>
+        <integer name="height" value="$res"/><rfilter type="box"/></film></sensor>"""
+
+
+def test_defaults_and_overrides(tmp_path):
+    path = tmp_path / "p.xml"
+    path.write_text(f'<scene version="3.0.0">\n{PARAM_SCENE}{PARAM_SENSOR}\n</scene>')
+    d = load_quiet(path)
+    assert (d.spp, d.camera.width, d.camera.height) == (16, 7, 20)
+    d = load_quiet(path, spp=64, res=33)
+    assert (d.spp, d.camera.width, d.camera.height) == (64, 7, 33)
+    assert d.integrator.type == "path"
+    assert d.integrator.params == {"max_depth": 3, "rr_depth": 5, "hide_emitters": False}
+    with pytest.raises(SceneError, match="unknown scene parameter.*sppp"):
+        load_description(path, sppp=3)
+
+
+def test_materials_refs_and_default_bsdf(tmp_path):
+    from jaxppg.render.bsdf import make_material
+    body = """<bsdf type="diffuse" id="red"><rgb name="reflectance" value="0.8, 0.1, 0.1"/></bsdf>
+<shape type="rectangle"><ref id="red"/></shape>
+<shape type="cube"><ref name="bsdf" id="red"/></shape>
+<shape type="rectangle"/>
+<shape type="rectangle"><bsdf type="twosided"><bsdf type="diffuse">
+    <spectrum name="reflectance" value="0.25"/></bsdf></bsdf></shape>
+<emitter type="constant"><rgb name="radiance" value="0.1, 0.2, 0.3"/></emitter>"""
+    d = load_quiet(write_scene(tmp_path, body))
+    assert len(d.bsdfs) == 3
+    assert np.all(d.material[:14] == d.material[0])
+    assert d.bsdfs[d.material[0]] == make_material("diffuse", {"reflectance": (0.8, 0.1, 0.1)}, [])
+    default = d.bsdfs[d.material[14]]
+    assert default.kind == "diffuse" and default.reflectance == (0.5, 0.5, 0.5)
+    nested = d.bsdfs[d.material[-1]]
+    assert nested.twosided and nested.reflectance == (0.25, 0.25, 0.25)
+    np.testing.assert_allclose(d.env_radiance, [0.1, 0.2, 0.3])
+    assert np.all(d.emitter == -1) and d.area_radiance.shape == (0, 3)
+    assert d.spp == 4                       # Mitsuba's default sample_count
+    assert d.integrator.params["max_depth"] == -1
+
+
+def test_guided_path_params_are_raw(tmp_path):
+    body = ('<integrator type="guided_path"><integer name="budget" value="12"/>'
+            '<string name="sample_combination" value="inversevar"/>'
+            '<boolean name="nee" value="true"/><float name="alpha" value="0.5"/></integrator>')
+    d = load_quiet(write_scene(tmp_path, body))
+    assert d.integrator == type(d.integrator)("guided_path", {
+        "budget": 12, "sample_combination": "inversevar", "nee": True, "alpha": 0.5})
+
+
+def test_harmless_substitutions_warn(tmp_path):
+    gaussian = SENSOR.replace('<rfilter type="box"/>', '<rfilter type="gaussian"/>')
+    with pytest.warns(UserWarning, match="gaussian.*box"):
+        load_description(write_scene(tmp_path, "", sensor=gaussian))
+    no_filter = SENSOR.replace('<rfilter type="box"/>', "")
+    with pytest.warns(UserWarning, match="default is gaussian"):
+        load_description(write_scene(tmp_path, "", sensor=no_filter))
+    stratified = SENSOR.replace("<film", '<sampler type="stratified"><integer '
+                                         'name="sample_count" value="9"/></sampler><film')
+    with pytest.warns(UserWarning, match="independent"):
+        assert load_description(write_scene(tmp_path, "", sensor=stratified)).spp == 9
+
+
+def test_degenerate_triangles_dropped_with_warning(tmp_path):
+    obj = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 2 0 0\nf 1 2 3\nf 1 2 4\nf 1 1 3\n"
+    (tmp_path / "d.obj").write_text(obj)
+    path = write_scene(tmp_path, '<shape type="obj" id="thin"><string name="filename" '
+                                 'value="d.obj"/></shape>')
+    with pytest.warns(UserWarning, match=r"scene.xml:\d+: <shape type=\"obj\" id=\"thin\">: "
+                                         r"dropped 2 degenerate triangle\(s\) of 3"):
+        d = load_description(path)
+    assert len(d.p0) == 1
+
+
+# --- bad input: each a SceneError naming file, line and element --------------------------
+
+def bad(tmp_path, body, marker, *fragments, sensor=SENSOR, **defaults):
+    return expect_error(write_scene(tmp_path, body, sensor=sensor), marker, *fragments, **defaults)
+
+
+def test_malformed_xml(tmp_path):
+    path = tmp_path / "broken.xml"
+    path.write_text('<scene version="3.0.0">\n<shape type="cube">\n</scene>\n')
+    with pytest.raises(SceneError, match=r"broken.xml:3: malformed XML: mismatched tag"):
+        load_description(path)
+
+
+def test_missing_scene_file(tmp_path):
+    with pytest.raises(SceneError, match="nothere.xml: cannot read the scene file"):
+        load_description(tmp_path / "nothere.xml")
+
+
+def test_missing_version_and_unknown_tags(tmp_path):
+    path = tmp_path / "nov.xml"
+    path.write_text("<scene>\n</scene>\n")
+    with pytest.raises(SceneError, match="nov.xml:1: <scene>: missing version"):
+        load_description(path)
+    bad(tmp_path, "<medium type=\"homogeneous\"/>", "<medium", "<medium type=\"homogeneous\">",
+        "unsupported element")
+    bad(tmp_path, '<include filename="other.xml"/>', "<include", "<include>", "not supported")
+    bad(tmp_path, '<shape type="cube"><texture type="bitmap"/></shape>', "<texture",
+        "textures are not supported")
+    bad(tmp_path, '<shape type="cube"><bsdf type="diffuse"><texture type="checkerboard" '
+                  'name="reflectance"/></bsdf></shape>', "<texture", "textures are not supported")
+
+
+@pytest.mark.parametrize("body, marker, fragments", [
+    ('<shape type="sphere"/>', "sphere", ("<shape type=\"sphere\">", "unsupported shape type")),
+    ('<integrator type="volpath"/>', "volpath", ("<integrator type=\"volpath\">",)),
+    ('<shape type="cube"><bsdf type="plastic"/></shape>', "plastic",
+     ("<bsdf type=\"plastic\">", "plastic")),
+    ('<emitter type="point"/>', "point", ("<emitter type=\"point\">",)),
+    ('<shape type="rectangle">\n<float name="radius" value="1"/></shape>', "radius",
+     ("<float name=\"radius\"", "unsupported parameter 'radius'")),
+    ('<shape type="cube"><bsdf type="diffuse">\n<float name="roughness" value="1"/></bsdf></shape>',
+     "roughness", ("roughness",)),
+])
+def test_unknown_plugins_and_parameters(tmp_path, body, marker, fragments):
+    bad(tmp_path, body, marker, *fragments)
+
+
+@pytest.mark.parametrize("prop, fragment", [
+    ('<float name="alpha" value="abc"/>', 'could not parse floating point value "abc"'),
+    ('<float name="alpha" value="nan"/>', "must be finite"),
+    ('<integer name="max_depth" value="1.5"/>', 'could not parse integer value "1.5"'),
+    ('<boolean name="hide_emitters" value="1"/>', 'could not parse boolean value "1"'),
+    ('<rgb name="radiance" value="1, 2"/>', "1 or 3 numbers"),
+    ('<spectrum name="radiance" value="400:1, 500:2"/>', "constant spectra"),
+    ('<float name="fov" value="20" foo="1"/>', 'unexpected attribute "foo"'),
+])
+def test_bad_values(tmp_path, prop, fragment):
+    body = f'<integrator type="path">\n{prop}\n</integrator>'
+    bad(tmp_path, body, prop, fragment)
+
+
+def test_wrong_property_type(tmp_path):
+    body = '<integrator type="path">\n<float name="max_depth" value="3"/>\n</integrator>'
+    bad(tmp_path, body, "max_depth", "wrong type", '<float name="max_depth"')
+
+
+def test_bad_transforms(tmp_path):
+    bad(tmp_path, rect_ops('<rotate axis="0, 0, 1" angle="90"/>'), "rotate",
+        'unexpected attribute "axis"', "value=")
+    bad(tmp_path, rect_ops('<translate x="abc"/>'), "translate", '"abc"', "<translate>")
+    bad(tmp_path, rect_ops('<matrix value="1 2 3"/>'), "matrix", "16")
+    bad(tmp_path, rect_ops('<shear value="1"/>'), "shear", "unknown transform operation")
+
+
+def rect_ops(ops):
+    return f'<shape type="rectangle"><transform name="to_world">\n{ops}\n</transform></shape>'
+
+
+def test_parameter_errors(tmp_path):
+    bad(tmp_path, '<shape type="cube">\n<float name="x" value="$size"/></shape>', "$size",
+        "undefined parameter $size")
+    bad(tmp_path, '<shape type="cube">\n<float name="x" value="$late"/></shape>\n'
+                  '<default name="late" value="1"/>', "$late", "undefined parameter $late")
+
+
+def test_ids_and_refs(tmp_path):
+    bad(tmp_path, '<bsdf type="diffuse" id="a"/>\n<bsdf type="conductor" id="a"/>',
+        'type="conductor"', "duplicate id 'a'", "line")
+    bad(tmp_path, '<shape type="cube">\n<ref id="nowhere"/></shape>', "nowhere",
+        "undefined id 'nowhere'")
+    bad(tmp_path, '<shape type="cube" id="c"/>\n<shape type="cube"><ref id="c"/></shape>',
+        '<ref id="c"', "expected a <bsdf>")
+
+
+def test_circular_bsdf_reference(tmp_path):
+    bad(tmp_path, '<bsdf type="twosided" id="loop">\n<ref id="loop"/></bsdf>', 'id="loop">',
+        "circular BSDF reference")
+
+
+def test_mesh_file_errors(tmp_path):
+    bad(tmp_path, '<shape type="obj">\n<string name="filename" value="missing.obj"/></shape>',
+        "missing.obj", "mesh file not found", "missing.obj")
+    (tmp_path / "garbage.obj").write_text("v 1 2 abc\n")
+    bad(tmp_path, '<shape type="obj">\n<string name="filename" value="garbage.obj"/></shape>',
+        "garbage.obj", "cannot read mesh file", "line 1")
+    (tmp_path / "garbage.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\nx\n")
+    bad(tmp_path, '<shape type="ply">\n<string name="filename" value="garbage.ply"/></shape>',
+        "garbage.ply", "cannot read mesh file")
+    (tmp_path / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    bad(tmp_path, '<shape type="obj" id="n">\n<string name="filename" value="nan.obj"/></shape>',
+        'id="n"', "NaN or Inf", '<shape type="obj" id="n">')
+    write_binary_ply(tmp_path / "inf.ply", [(0, 0, 0), (np.inf, 0, 0), (0, 1, 0)], [(0, 1, 2)])
+    bad(tmp_path, '<shape type="ply" id="i">\n<string name="filename" value="inf.ply"/></shape>',
+        'id="i"', "NaN or Inf")
+
+
+def test_emitter_errors(tmp_path):
+    body = ('<shape type="rectangle" id="flat">\n<transform name="to_world"><scale x="0"/>'
+            '</transform>\n<emitter type="area">\n<rgb name="radiance" value="1"/></emitter>'
+            '</shape>')
+    with pytest.warns(UserWarning, match="dropped 2"):
+        bad(tmp_path, body, '<emitter', "zero area", '<emitter type="area">')
+    bad(tmp_path, '<shape type="cube"><emitter type="area">\n<rgb name="radiance" '
+                  'value="1, -2, 1"/></emitter></shape>', "radiance", "must not be negative")
+    bad(tmp_path, '<emitter type="constant">\n<spectrum name="radiance" value="-1"/></emitter>',
+        "radiance", "must not be negative")
+    bad(tmp_path, '<emitter type="area"/>', "area", "nested inside a <shape>")
+    bad(tmp_path, '<emitter type="constant"/>\n<emitter type="constant" id="second"/>', "second",
+        "only one environment")
+
+
+def test_sensor_errors(tmp_path):
+    path = tmp_path / "nosensor.xml"
+    path.write_text('<scene version="3.0.0"><shape type="cube"/></scene>')
+    with pytest.raises(SceneError, match="nosensor.xml: the scene has no <sensor>"):
+        load_description(path)
+    bad(tmp_path, "", "orthographic", "only perspective",
+        sensor='<sensor type="orthographic"/>')
+    bad(tmp_path, "", "fov_axis", "unknown fov_axis",
+        sensor=SENSOR.replace("<film", '<string name="fov_axis" value="z"/>\n<film'))
+    bad(tmp_path, "", "width", "'width' must be positive",
+        sensor=SENSOR.replace('name="width" value="32"', 'name="width" value="0"'))
