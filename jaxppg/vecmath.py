@@ -3,6 +3,7 @@
 A batch of N vectors is an array of shape ``[3, N]`` (x, y, z rows), so that every
 component is contiguous and XLA fuses the element-wise math; scalars per item are ``[N]``.
 """
+import jax
 import jax.numpy as jnp
 
 
@@ -61,3 +62,18 @@ def to_world(v, s, t, n):
 def luminance(rgb):
     """Rec. 709 luminance of ``[3, ...]`` linear RGB (the weights Mitsuba 3 uses)."""
     return 0.212671 * rgb[0] + 0.715160 * rgb[1] + 0.072169 * rgb[2]
+
+
+def materialize(tree):
+    """``tree`` unchanged, computed once into buffers before any consumer runs.
+
+    XLA on CPU fuses a producer into every consumer and recomputes it there (and drops
+    ``lax.optimization_barrier``), which multiplies the cost of long element-wise chains such
+    as intersection → surface → BSDF (measured 4x on a whole bounce). A conditional is a
+    fusion boundary: its predicate ``(bits | 1) != 0`` of the first leaf's first element is
+    always true, but the compiler cannot fold it (the zeros branch never runs).
+    """
+    first = jnp.ravel(jax.tree.leaves(tree)[0])[0]
+    bits = jax.lax.bitcast_convert_type(first.astype(jnp.float32), jnp.uint32)
+    return jax.lax.cond((bits | 1) != 0, lambda t: t,
+                        lambda t: jax.tree.map(jnp.zeros_like, t), tree)

@@ -25,6 +25,23 @@ def test_render_writes_exr_png_and_stats(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.exr", "box.png", "stats.json"]
 
 
+def test_guided_render_writes_per_iteration_stats(tmp_path):
+    out, stats = tmp_path / "g.exr", tmp_path / "g.json"
+    assert cli.main(["render", "--integrator", "ppg", "--preset", "paper", "--spp", "12",
+                     "--set", "res=8", "--set", "sppPerPass=2", "--out", str(out), "--stats", str(stats)]) == 0
+    data = json.loads(stats.read_text())
+    assert STATS_KEYS <= set(data) and data["integrator"] == "ppg" and data["spp"] == 12
+    iterations = data["iterations"]
+    # 6 passes of 2 spp: iterations of 1 and 5 passes (1 leaves 5 ≥ 2; 2 would leave 3 < 4)
+    assert [it["spp"] for it in iterations] == [2, 10]
+    for it in iterations:
+        assert {"spp", "seconds", "variance", "weight", "mean_bsdf_fraction", "stree_leaves", "dtree_nodes"} <= set(it)
+    assert iterations[-1]["weight"] == 1.0            # paper: automatic = keep the final iteration
+    assert iterations[1]["mean_bsdf_fraction"] == 0.5  # paper: fixed α
+    assert data["parameters"]["sppPerPass"] == 2 and data["parameters"]["spatialFilter"] == "nearest"
+    assert np.all(np.isfinite(io.read_exr(out)))
+
+
 def test_same_seed_same_image_other_seed_other_image(tmp_path):
     paths = [tmp_path / f"{name}.exr" for name in ("a", "b", "c")]
     for path, seed in zip(paths, ("7", "7", "8")):
@@ -39,7 +56,8 @@ def test_same_seed_same_image_other_seed_other_image(tmp_path):
     (["render", "--bogus"], "--bogus"),
     (["render", "--nee", "sometimes"], "--nee"),
     (["render", "--nee", "kickstart"], "kickstart"),
-    (["render", "--integrator", "ppg"], "ppg"),
+    (["render", "--integrator", "ppg", "--set", "spatialFilter=gaussian"], "spatialFilter"),
+    (["render", "--integrator", "ppg", "--preset", "fancy"], "--preset"),
     (["render", "--set", "res"], "NAME=VALUE"),
     (["render", "--set", "sTreeThreshold=4000"], "sTreeThreshold"),
     (["render", "--out", "image.png"], ".exr"),

@@ -587,3 +587,31 @@ def test_sensor_errors(tmp_path):
         sensor=SENSOR.replace("<film", '<string name="fov_axis" value="z"/>\n<film'))
     bad(tmp_path, "", "width", "'width' must be positive",
         sensor=SENSOR.replace('name="width" value="32"', 'name="width" value="0"'))
+
+
+def test_emitting_shape_without_bsdf_reflects_nothing_as_in_mitsuba(tmp_path):
+    """Mitsuba 3 gives an area-emitting shape with no BSDF one that reflects nothing: the
+    same scene renders identically there with an explicit black diffuse and differently with
+    the default diffuse 0.5 (checked against Mitsuba itself)."""
+    import mitsuba as mi
+    mi.set_variant("scalar_rgb")
+    light = ('<shape type="rectangle"><transform name="to_world"><rotate x="1" angle="90"/>'
+             '<translate y="1"/></transform><emitter type="area"><rgb name="radiance" value="1"/>'
+             '</emitter>{bsdf}</shape>')
+    floor = '<shape type="rectangle"><transform name="to_world"><rotate x="1" angle="-90"/></transform></shape>'
+    sensor = ('<sensor type="perspective"><transform name="to_world"><lookat origin="0, 0.5, 2" '
+              'target="0, 0.2, 0" up="0, 1, 0"/></transform><film type="hdrfilm"><integer name="width" '
+              'value="8"/><integer name="height" value="8"/><rfilter type="box"/></film></sensor>')
+    means = {}
+    for label, bsdf in (("none", ""), ("black", '<bsdf type="diffuse"><float name="reflectance" value="0"/></bsdf>'),
+                        ("grey", '<bsdf type="diffuse"/>')):
+        path = tmp_path / f"{label}.xml"
+        path.write_text(f'<scene version="3.0.0"><integrator type="path"/>{sensor}{light.format(bsdf=bsdf)}{floor}</scene>')
+        means[label] = float(np.asarray(mi.render(mi.load_file(str(path)), spp=64, seed=1)).mean())
+        if label == "none":
+            d = load_description(path)
+            light_material = d.bsdfs[d.material[d.emitter >= 0][0]]
+            assert light_material.kind == "diffuse" and tuple(light_material.reflectance) == (0.0, 0.0, 0.0)
+            floor_material = d.bsdfs[d.material[d.emitter < 0][0]]
+            assert tuple(floor_material.reflectance) == (0.5, 0.5, 0.5)
+    assert means["none"] == means["black"] and means["grey"] > means["none"]

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .. import vecmath
 from . import triangle
 
 BOX_SLACK = 1.0 + 4.0 * 2.0 ** -23   # widens slab exits against rounding (Ize 2013)
@@ -87,28 +88,29 @@ def _unpack(rec):
 
 def _brute(accel, o, d, rs, t, any_hit):
     """Loop over all triangles; returns the updated ``(t, prim)`` (any-hit: ``(t, None)``,
-    ``t = -1`` where hit: a lone float carry fuses best)."""
-    num = accel.tris.shape[0]
+    ``t = -1`` where hit: a lone float carry fuses best).
+
+    The table is padded with all-zero rows to a multiple of ``unroll`` (a zero row never
+    hits: its plane test ``|z(o)| > 0`` fails), so every test runs inside the loop: tests
+    left outside it compile to separate, much slower kernels (measured ~7x per triangle)."""
+    unroll = accel.unroll
+    steps = -(-accel.tris.shape[0] // unroll)
+    tris = jnp.pad(accel.tris, ((0, steps * unroll - accel.tris.shape[0]), (0, 0)))
 
     def test(i, rec):
-        m = [accel.tris[i, k] for k in range(14)]
+        m = [tris[i, k] for k in range(14)]
         if any_hit:
             return jnp.where(triangle.intersect(m, o, d, rs, rec)[0], -1.0, rec)
         hit, th, _, _ = triangle.intersect(m, o, d, rs, jnp.real(rec))
         return jnp.where(hit, _record(th, jnp.full(th.shape, i)), rec)
-
-    unroll = accel.unroll
 
     def body(j, rec):
         for u in range(unroll):
             rec = test(j * unroll + u, rec)
         return rec
 
-    full = num // unroll
     rec = t if any_hit else _record(t, jnp.full(t.shape, -1, jnp.int32))
-    rec = lax.fori_loop(0, full, body, rec)
-    for i in range(full * unroll, num):
-        rec = test(i, rec)
+    rec = lax.fori_loop(0, steps, body, rec)
     return (rec, None) if any_hit else _unpack(rec)
 
 
@@ -224,8 +226,9 @@ def intersect(accel: Accel, o, d, tmax) -> Hit:
     found = prim >= 0
     rows = accel.tris[jnp.maximum(prim, 0)].T
     _, _, b1, b2 = triangle.intersect(rows, o, d, rs, t)
-    return Hit(jnp.where(found, t, jnp.inf), prim,
-               jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
+    hit = Hit(jnp.where(found, t, jnp.inf), prim,
+              jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
+    return vecmath.materialize(hit)
 
 
 def occluded(accel: Accel, o, d, tmax):

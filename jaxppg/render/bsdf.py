@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxppg.render import fresnel, microfacet, warp
-from jaxppg.vecmath import dot
+from jaxppg.vecmath import dot, materialize
 
 DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC = range(5)
 KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "roughconductor": ROUGHCONDUCTOR,
@@ -228,8 +228,12 @@ class BSDFSample(NamedTuple):
 
 
 def _gather(mats, mid):
+    """The materials of ``mid [N]`` as per-ray arrays, computed once (see
+    `vecmath.materialize`); ``[3, M]`` rows are gathered one by one, as ``[N]`` gathers (a
+    ``[3, M]`` gather yields ``[N, 3]`` and a transposed layout on the CPU)."""
     mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
-    return Materials(*(a[..., mid] for a in mats))
+    return materialize(Materials(*(a[mid] if a.ndim == 1 else jnp.stack([r[mid] for r in a])
+                                   for a in mats)))
 
 
 def _front(g, wi, *ws):
@@ -292,9 +296,12 @@ def eval_pdf(mats, mid, wi, wo):
                       front & (is_diff | (is_rc & (dot_o > 0.0))))
     cos_pi = cos_o * warp.INV_PI
     value = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_f), 0.0)
+    density = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_pdf), 0.0)
+    # the per-ray scalars once, before the per-channel products
+    value, density, reflect, dot_i = materialize((value, density, reflect, dot_i))
     tint = jnp.where(is_rd & ~reflect, g.transmittance, g.reflectance)
     tint = tint * jnp.where(is_rc, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
-    return value * tint, jnp.where(valid, jnp.where(is_diff, cos_pi, micro_pdf), 0.0)
+    return value * tint, density
 
 
 def evaluate(mats, mid, wi, wo):
@@ -338,9 +345,6 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
     cos_o, dot_o = wo[2], dot(wo, m)
 
     g1_o = jnp.where(rough, microfacet.smith_g1(wo, m, alpha), 1.0)
-    tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
-    tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
-    weight = tint * g1_o
 
     lobe_p = jnp.where(is_diel, jnp.where(sel_r, f_d, 1.0 - f_d), 1.0)
     # |dm/dwo| (wo is built from m here, so wo·m is as accurate as wi·m)
@@ -352,6 +356,11 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
 
     valid = jnp.where(is_diel, cos_i != 0.0, (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
     valid = valid & (p > 0.0) & (g1_o > 0.0)
+    # the per-ray scalars once, before the per-channel products
+    wo, g1_o, p, valid, sel_r, dot_i, eta_ti = materialize((wo, g1_o, p, valid, sel_r, dot_i, eta_ti))
+    tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
+    tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
+    weight = tint * g1_o
     return BSDFSample(jnp.stack([wo[0], wo[1], wo[2] * s]), jnp.where(valid, weight, 0.0),
                       jnp.where(valid, p, 0.0), (kind == CONDUCTOR) | (kind == DIELECTRIC))
 

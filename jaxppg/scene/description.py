@@ -4,7 +4,8 @@ The supported subset, with Mitsuba 3's names, defaults and meaning:
 
 - shapes ``rectangle``, ``cube``, ``obj``, ``ply`` (``filename`` relative to the XML file's
   folder, ``face_normals``, ``flip_normals``, ``to_world``), a ``<bsdf>`` or ``<ref id>`` each
-  (default: ``diffuse`` with reflectance 0.5), optionally ``<emitter type="area">``;
+  (default: ``diffuse`` with reflectance 0.5, or a black one on an emitting shape, as in
+  Mitsuba 3), optionally ``<emitter type="area">``;
 - BSDFs built by ``jaxppg.render.bsdf.make_material``;
 - ``<emitter type="constant">`` (``radiance``, default 1);
 - sensor ``perspective`` (``fov``, ``fov_axis``, ``near_clip``, ``far_clip``, ``to_world``)
@@ -177,11 +178,15 @@ class _Loader:
         self.materials[key] = material
         return material
 
-    def _index(self, node):
-        """Index into ``bsdfs`` of the material of ``node`` (``None``: Mitsuba's default)."""
-        key = id(node)
+    def _index(self, node, emitting=False):
+        """Index into ``bsdfs`` of the material of ``node``. ``None`` is Mitsuba 3's default:
+        diffuse 0.5, except that an emitting shape without a BSDF reflects nothing."""
+        key = ("default", emitting) if node is None else id(node)
         if key not in self.bsdf_index:
-            material = make_material("diffuse", {}, []) if node is None else self._material(node)
+            if node is None:
+                material = make_material("diffuse", {"reflectance": 0.0} if emitting else {}, [])
+            else:
+                material = self._material(node)
             self.bsdf_index[key] = len(self.bsdfs)
             self.bsdfs.append(material)
         return self.bsdf_index[key]
@@ -271,7 +276,7 @@ class _Loader:
             emitter_index = len(self.area_radiance)
             self.area_radiance.append(radiance)
 
-        bsdf = self._index(bsdf_nodes[0] if bsdf_nodes else None)
+        bsdf = self._index(bsdf_nodes[0] if bsdf_nodes else None, emitting=bool(emitters))
         self.tris.append(tris)
         self.material.append(np.full(len(tris), bsdf, np.int32))
         self.emitter.append(np.full(len(tris), emitter_index, np.int32))

@@ -1,0 +1,85 @@
+"""Speed against error: PT, PPG `paper`, each improvement alone, and `improved`.
+
+    python benchmarks/guiding.py [--res 128] [--spp 256 1024 4096] [--ref-spp 65536]
+                                 [--scenes cornell-box-small-light:never cornell-box-glass:always cornell-box:always]
+
+relMSE = mean over pixels and channels of (x − ref)² / (ref² + 0.01) against a converged
+reference (Mitsuba 3 `scalar_rgb` at --ref-spp, cached as out/reference-SCENE-RES-SPP.exr).
+For each spp budget every method renders at equal spp; PT also renders for the time the
+`improved` run took (equal time). Prints one table per scene, with guided cost per sample
+relative to PT.
+"""
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+import jaxppg
+from jaxppg import io
+from jaxppg.guiding import parameters
+from jaxppg.guiding.integrator import render_ppg
+from jaxppg.render.driver import render_path
+
+ROOT = Path(__file__).resolve().parent.parent
+# each improvement alone, on top of `paper`
+METHODS = {
+    "paper": {},
+    "paper+inversevar": {"sampleCombination": "inversevar"},
+    "paper+filters": {"spatialFilter": "stochastic", "directionalFilter": "box"},
+    "paper+learned-alpha": {"bsdfSamplingFractionLoss": "kl"},
+}
+
+
+def rel_mse(image, ref):
+    return float(np.mean((image - ref) ** 2 / (ref ** 2 + 0.01)))
+
+
+def reference(scene_path, res, spp):
+    cache = ROOT / "out" / f"reference-{scene_path.stem}-{res}-{spp}.exr"
+    if cache.exists():
+        return io.read_exr(cache)
+    import mitsuba as mi
+    mi.set_variant("scalar_rgb")
+    image = np.asarray(mi.render(mi.load_file(str(scene_path), res=str(res)), spp=spp), np.float32)
+    cache.parent.mkdir(exist_ok=True)
+    io.write_exr(cache, image)
+    return image
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--res", type=int, default=128)
+    ap.add_argument("--spp", type=int, nargs="+", default=[256, 1024, 4096])
+    ap.add_argument("--ref-spp", type=int, default=65536)
+    ap.add_argument("--scenes", nargs="+",
+                    default=["cornell-box-small-light:never", "cornell-box-glass:always", "cornell-box:always"])
+    args = ap.parse_args()
+    for item in args.scenes:
+        name, nee = item.split(":")
+        path = ROOT / "scenes" / f"{name}.xml"
+        scene = jaxppg.load_scene(path, res=str(args.res))
+        ref = reference(path, args.res, args.ref_spp)
+        print(f"\n{name} ({args.res}x{args.res}, nee {nee}, reference {args.ref_spp} spp)")
+        print(f"{'spp':>6} {'method':<22}{'relMSE':>12}{'seconds':>10}{'vs PT':>8}")
+        for spp in args.spp:
+            pt_image, pt_stats, _ = render_path(scene, spp=spp, nee="always" if nee == "always" else "never")
+            pt = rel_mse(pt_image, ref)
+            print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}")
+            runs = [(label, parameters.resolve("paper", over)) for label, over in METHODS.items()]
+            runs.append(("improved", parameters.resolve("improved")))
+            for label, params in runs:
+                t0 = time.perf_counter()
+                result = render_ppg(scene, params, spp=spp, nee=nee)
+                err = rel_mse(result.image, ref)
+                print(f"{spp:>6} {label:<22}{err:>12.4g}{result.stats['render_seconds']:>10.2f}{err / pt:>8.2f}")
+            seconds = result.stats["render_seconds"]
+            pt_image, pt_stats, _ = render_path(scene, seconds=seconds, nee="always" if nee == "always" else "never")
+            pt_t = rel_mse(pt_image, ref)
+            print(f"{spp:>6} {'pt, equal time':<22}{pt_t:>12.4g}{pt_stats['render_seconds']:>10.2f}"
+                  f"   improved/pt at equal time {err / pt_t:.2f}; cost per sample "
+                  f"{seconds / spp / (pt_stats['render_seconds'] / pt_stats['spp']):.2f}x PT")
+
+
+if __name__ == "__main__":
+    main()
