@@ -10,7 +10,6 @@ For each spp budget every method renders at equal spp; PT also renders for the t
 relative to PT.
 """
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
@@ -69,7 +68,6 @@ def main():
             runs = [(label, parameters.resolve("paper", over)) for label, over in METHODS.items()]
             runs.append(("improved", parameters.resolve("improved")))
             for label, params in runs:
-                t0 = time.perf_counter()
                 result = render_ppg(scene, params, spp=spp, nee=nee)
                 err = rel_mse(result.image, ref)
                 print(f"{spp:>6} {label:<22}{err:>12.4g}{result.stats['render_seconds']:>10.2f}{err / pt:>8.2f}")

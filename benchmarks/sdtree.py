@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxppg.guiding import directions, inspect, sdtree, splat
+from jaxppg.guiding import inspect, sdtree, splat
 from jaxppg.guiding.refine import build, refine, split_leaves
 from jaxppg.guiding.sdtree import SDTreeConfig
 

@@ -59,21 +59,54 @@ def to_world(v, s, t, n):
     return v[0] * s + v[1] * t + v[2] * n
 
 
+def take(table, index):
+    """``table[..., index]`` for a ``[T]`` or ``[K, T]`` table and ``index [N]``, gathered row by
+    row: XLA on CPU gathers ``[K, T]`` columns as ``[N, K]`` and leaves the result in a
+    transposed layout, which makes every consumer of the ``[K, N]`` value strided (measured
+    2x slower than K ``[N]`` gathers; a flat ``[K, N]`` gather of ``k T + index``, 2x too)."""
+    if table.ndim == 1:
+        return table[index]
+    return jnp.stack([row[index] for row in table])
+
+
+def sincos_2pi(u):
+    """``(cos 2πu, sin 2πu)`` for ``u`` in [0, 1], as vectorisable polynomials (XLA's CPU
+    sin and cos cost ~4 ns each): with q = round(4u) and x = (4u − q) π/2 ∈ [−π/4, π/4],
+    Taylor series to x⁹ / x⁸ (error < 3e-8), rotated by q quarter turns."""
+    q = jnp.round(4.0 * u)
+    x = (4.0 * u - q) * (0.5 * jnp.pi)
+    x2 = x * x
+    sin_x = x * (1.0 + x2 * (-1.0 / 6 + x2 * (1.0 / 120 + x2 * (-1.0 / 5040 + x2 / 362880))))
+    cos_x = 1.0 + x2 * (-0.5 + x2 * (1.0 / 24 + x2 * (-1.0 / 720 + x2 / 40320)))
+    k = q.astype(jnp.int32) & 3
+    swap = (k & 1) == 1
+    c = jnp.where(swap, sin_x, cos_x)
+    s = jnp.where(swap, cos_x, sin_x)
+    return jnp.where((k == 1) | (k == 2), -c, c), jnp.where(k >= 2, -s, s)
+
+
 def luminance(rgb):
     """Rec. 709 luminance of ``[3, ...]`` linear RGB (the weights Mitsuba 3 uses)."""
     return 0.212671 * rgb[0] + 0.715160 * rgb[1] + 0.072169 * rgb[2]
 
 
-def materialize(tree):
-    """``tree`` unchanged, computed once into buffers before any consumer runs.
+def once(fn, *args):
+    """``fn(*args)``, computed once into buffers before any consumer runs.
 
     XLA on CPU fuses a producer into every consumer and recomputes it there (and drops
     ``lax.optimization_barrier``), which multiplies the cost of long element-wise chains such
     as intersection → surface → BSDF (measured 4x on a whole bounce). A conditional is a
-    fusion boundary: its predicate ``(bits | 1) != 0`` of the first leaf's first element is
-    always true, but the compiler cannot fold it (the zeros branch never runs).
+    fusion boundary: ``fn`` runs as its taken branch, under the predicate
+    ``(bits | 1) != 0`` of the first argument element, which is always true but
+    cannot be folded by the compiler (the zeros branch never runs). Computing inside the
+    branch, rather than passing finished values through it, avoids copying them.
     """
-    first = jnp.ravel(jax.tree.leaves(tree)[0])[0]
-    bits = jax.lax.bitcast_convert_type(first.astype(jnp.float32), jnp.uint32)
-    return jax.lax.cond((bits | 1) != 0, lambda t: t,
-                        lambda t: jax.tree.map(jnp.zeros_like, t), tree)
+    leaves = [x for x in jax.tree.leaves(args) if jnp.size(x) > 0]
+    if not leaves:
+        return fn(*args)
+    first = jnp.ravel(leaves[0])[0]
+    bits = jax.lax.bitcast_convert_type(jnp.asarray(first, jnp.float32), jnp.uint32)
+    shapes = jax.eval_shape(fn, *args)
+    return jax.lax.cond((bits | 1) != 0, fn,
+                        lambda *_: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes),
+                        *args)

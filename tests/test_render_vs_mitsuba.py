@@ -17,7 +17,7 @@ SCENES = jaxppg.api.BUNDLED_SCENES
 RES = 32
 # (scene, nee): spp, slow
 CASES = {
-    ("cornell-box", "always"): (1024, False),
+    ("cornell-box", "always"): (2048, False),
     ("cornell-box", "never"): (4096, True),
     ("material-spheres", "always"): (1024, False),
     ("material-spheres", "never"): (2048, True),

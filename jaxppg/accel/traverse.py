@@ -222,13 +222,17 @@ def intersect(accel: Accel, o, d, tmax) -> Hit:
     rs = triangle.ray_scale(o, accel.scene_scale)
     run = _brute if accel.method == "brute" else _bvh
     t, prim = run(accel, o, d, rs, t, False)
-    # Barycentrics of the winner: one gather and one more test (same arithmetic, same t).
+    return vecmath.once(_winner, accel.tris, o, d, rs, t, prim)
+
+
+def _winner(tris, o, d, rs, t, prim):
+    """The :class:`Hit` of ``(t, prim)``: barycentrics from one gather of the winning
+    triangle and one more test (same arithmetic, same t)."""
     found = prim >= 0
-    rows = accel.tris[jnp.maximum(prim, 0)].T
+    rows = tris[jnp.maximum(prim, 0)].T
     _, _, b1, b2 = triangle.intersect(rows, o, d, rs, t)
-    hit = Hit(jnp.where(found, t, jnp.inf), prim,
-              jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
-    return vecmath.materialize(hit)
+    return Hit(jnp.where(found, t, jnp.inf), prim,
+               jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
 
 
 def occluded(accel: Accel, o, d, tmax):

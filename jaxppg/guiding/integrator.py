@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import JaxppgError
 from ..render import film as film_ops
 from ..render.camera import generate_rays
-from ..render.driver import device_name, path_settings
+from ..render.driver import path_settings, run_stats, sample_budget
 from ..render.path import PathSettings, trace
 from ..render.progress import Progress
 from . import alpha, combine, refine, schedule, sdtree, splat
@@ -112,12 +112,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         raise JaxppgError(f"--nee {nee}: choose never, always or kickstart")
     base = path_settings(scene, "never" if nee == "never" else "always")
     settings = base._replace(record_vertices=recorded_vertices(base, params))
-    if seconds is None and spp is None:
-        spp = scene.description.spp
-    if spp is not None and spp < 1:
-        raise JaxppgError(f"--spp {spp}: must be at least 1")
-    if seconds is not None and not seconds > 0:
-        raise JaxppgError(f"--time {seconds}: must be a positive number of seconds")
+    spp = sample_budget(scene, spp, seconds)
     width, height = scene.width, scene.height
     m = params.spp_per_pass
     config = tree_config or sdtree.SDTreeConfig()
@@ -198,17 +193,9 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     bar.close()
     for it, w in zip(iterations, np.asarray(weights)):
         it["weight"] = float(w)
-    done_spp = done_passes * m
-    stats = {
-        "scene": scene.description.path, "integrator": "ppg", "spp": done_spp,
-        "width": width, "height": height, "compile_seconds": compile_seconds,
-        "render_seconds": render_seconds,
-        "paths_per_second": done_spp * width * height / max(render_seconds, 1e-9),
-        "device": device_name(), "nee": nee, "seed": seed,
-        "max_depth": settings.max_depth, "rr_depth": settings.rr_depth, "rays": rays,
-        "triangles": scene.num_triangles, "rejected_records": rejected,
-        "parameters": {name: getattr(params, field) for name, field in REFERENCE_NAMES.items()},
-        "iterations": iterations,
-    }
+    stats = run_stats(scene, "ppg", settings, done_passes * m, compile_seconds, render_seconds,
+                      nee, seed, rays)
+    stats.update(rejected_records=rejected, iterations=iterations,
+                 parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
     as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, width, height)), posinf=0.0)
     return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=tree)

@@ -9,11 +9,12 @@ defaults are Mitsuba 3's. Device functions work in the local shading frame (z = 
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxppg.render import fresnel, microfacet, warp
-from jaxppg.vecmath import dot, materialize
+from jaxppg.vecmath import dot, once, take
 
 DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC = range(5)
 KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "roughconductor": ROUGHCONDUCTOR,
@@ -227,13 +228,14 @@ class BSDFSample(NamedTuple):
     delta: object   # bool [N]
 
 
-def _gather(mats, mid):
-    """The materials of ``mid [N]`` as per-ray arrays, computed once (see
-    `vecmath.materialize`); ``[3, M]`` rows are gathered one by one, as ``[N]`` gathers (a
-    ``[3, M]`` gather yields ``[N, 3]`` and a transposed layout on the CPU)."""
-    mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
-    return materialize(Materials(*(a[mid] if a.ndim == 1 else jnp.stack([r[mid] for r in a])
-                                   for a in mats)))
+def gather(mats, mid) -> Materials:
+    """The materials of ``mid [N]`` as per-ray arrays (``[3, N]`` RGB rows), computed once
+    (`vecmath.once`): the ``*_at`` functions take them, so that a caller that evaluates and
+    samples at the same points gathers once."""
+    def rows(mats, mid):
+        mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
+        return Materials(*(take(a, mid) for a in mats))
+    return once(rows, mats, mid)
 
 
 def _front(g, wi, *ws):
@@ -264,7 +266,41 @@ def eval_pdf(mats, mid, wi, wo):
     rough dielectric (1 for the conductor, whose F is the conductor Fresnel, per channel).
     Delta lobes give 0 and 0; non-dielectrics are one-sided (0 unless cos θi, cos θo > 0).
     """
-    g = _gather(mats, mid)
+    return eval_pdf_at(gather(mats, mid), wi, wo)
+
+
+def eval_pdf_at(g, wi, wo):
+    """:func:`eval_pdf` for materials ``g`` from :func:`gather`."""
+    return _if_all_diffuse(_eval_diffuse, _eval_general, g, wi, wo)
+
+
+def _if_all_diffuse(diffuse, general, g, *args):
+    """``diffuse(g, *args)`` when every ray's material is diffuse (checked at run time), else
+    ``general(g, *args)``; both give the same values on diffuse rays, the first skips the
+    GGX and Fresnel arithmetic that the branch-free general form evaluates for every ray.
+    Being a conditional, it also computes its result once (see `vecmath.once`)."""
+    return jax.lax.cond(jnp.all(g.kind == DIFFUSE), diffuse, general, g, *args)
+
+
+def _eval_diffuse(g, wi, wo):
+    """:func:`eval_pdf_at` for diffuse materials only."""
+    _, wi, wo = _front(g, wi, wo)
+    valid = (wi[2] > 0.0) & (wo[2] > 0.0)
+    value = jnp.where(valid, wo[2] * warp.INV_PI, 0.0)
+    return value * g.reflectance, value
+
+
+def _eval_general(g, wi, wo):
+    # the per-ray scalars once, before the per-channel products
+    value, density, reflect, dot_i = once(_eval_scalars, g, wi, wo)
+    is_rc, is_rd = (g.kind == ROUGHCONDUCTOR), (g.kind == ROUGHDIELECTRIC)
+    tint = jnp.where(is_rd & ~reflect, g.transmittance, g.reflectance)
+    tint = tint * jnp.where(is_rc, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
+    return value * tint, density
+
+
+def _eval_scalars(g, wi, wo):
+    """The channel-independent part of :func:`eval_pdf`: ``(value, pdf, reflect, wi·m)``."""
     _, wi, wo = _front(g, wi, wo)
     cos_i, cos_o = wi[2], wo[2]
     is_diff, is_rc = (g.kind == DIFFUSE), (g.kind == ROUGHCONDUCTOR)
@@ -297,11 +333,7 @@ def eval_pdf(mats, mid, wi, wo):
     cos_pi = cos_o * warp.INV_PI
     value = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_f), 0.0)
     density = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_pdf), 0.0)
-    # the per-ray scalars once, before the per-channel products
-    value, density, reflect, dot_i = materialize((value, density, reflect, dot_i))
-    tint = jnp.where(is_rd & ~reflect, g.transmittance, g.reflectance)
-    tint = tint * jnp.where(is_rc, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
-    return value * tint, density
+    return value, density, reflect, dot_i
 
 
 def evaluate(mats, mid, wi, wo):
@@ -322,7 +354,40 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
     Smooth kinds use m = n. Weights: diffuse ρ; conductor F_c ρ_s G1(wo); dielectric
     ρ_s G1(wo) (reflection) or τ_s G1(wo) / η² (transmission), G1 = 1 for smooth kinds.
     """
-    g = _gather(mats, mid)
+    return sample_at(gather(mats, mid), wi, u_lobe, u_dir)
+
+
+def sample_at(g, wi, u_lobe, u_dir) -> BSDFSample:
+    """:func:`sample` for materials ``g`` from :func:`gather`."""
+    return _if_all_diffuse(_sample_diffuse, _sample_general, g, wi, u_lobe, u_dir)
+
+
+def _sample_diffuse(g, wi, u_lobe, u_dir):
+    """:func:`sample_at` for diffuse materials only (cosine hemisphere)."""
+    s, wi = _front(g, wi)
+    # warp.cosine_hemisphere's mapping (r = √u₀, φ = 2πu₁), with the polynomial sin/cos,
+    # computed once and then stacked (a stack fused with its producers is scalar code)
+    x, y, z = once(warp.cosine_hemisphere, u_dir)
+    p = z * warp.INV_PI
+    valid = (wi[2] > 0.0) & (z > 0.0) & (p > 0.0)
+    return BSDFSample(jnp.stack([x, y, z * s]), jnp.where(valid, g.reflectance, 0.0),
+                      jnp.where(valid, p, 0.0), jnp.zeros_like(valid))
+
+
+def _sample_general(g, wi, u_lobe, u_dir):
+    # the per-ray scalars once, before the per-channel products
+    wo, g1_o, p, valid, sel_r, dot_i, eta_ti = once(_sample_scalars, g, wi, u_lobe, u_dir)
+    is_cond = (g.kind == ROUGHCONDUCTOR) | (g.kind == CONDUCTOR)
+    tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
+    tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
+    weight = tint * g1_o
+    return BSDFSample(wo, jnp.where(valid, weight, 0.0), p,
+                      (g.kind == CONDUCTOR) | (g.kind == DIELECTRIC))
+
+
+def _sample_scalars(g, wi, u_lobe, u_dir):
+    """The channel-independent part of :func:`sample`: ``(wo [3, N], G1(wo), pdf, valid,
+    reflected, wi·m, 1/η)`` (pdf 0 where invalid)."""
     s, wi = _front(g, wi)
     cos_i = wi[2]
     kind = g.kind
@@ -356,16 +421,11 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
 
     valid = jnp.where(is_diel, cos_i != 0.0, (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
     valid = valid & (p > 0.0) & (g1_o > 0.0)
-    # the per-ray scalars once, before the per-channel products
-    wo, g1_o, p, valid, sel_r, dot_i, eta_ti = materialize((wo, g1_o, p, valid, sel_r, dot_i, eta_ti))
-    tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
-    tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
-    weight = tint * g1_o
-    return BSDFSample(jnp.stack([wo[0], wo[1], wo[2] * s]), jnp.where(valid, weight, 0.0),
-                      jnp.where(valid, p, 0.0), (kind == CONDUCTOR) | (kind == DIELECTRIC))
+    return (jnp.stack([wo[0], wo[1], wo[2] * s]), g1_o, jnp.where(valid, p, 0.0), valid, sel_r,
+            dot_i, eta_ti)
 
 
 def is_smooth(mats, mid):
     """``bool [N]``: the material has a non-delta lobe (diffuse or GGX), so guiding applies."""
-    kind = _gather(mats, mid).kind
+    kind = gather(mats, mid).kind
     return (kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)

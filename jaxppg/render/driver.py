@@ -58,6 +58,30 @@ def _launch(arrays, settings, width, height, m, film, key):
 _launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4))
 
 
+def sample_budget(scene, spp, seconds):
+    """The spp to render: ``spp``, or the scene's ``sample_count`` when neither budget is
+    given, or None for a time budget of ``seconds``; bad values are a `JaxppgError`."""
+    if spp is not None and spp < 1:
+        raise JaxppgError(f"--spp {spp}: must be at least 1")
+    if seconds is not None and not seconds > 0:
+        raise JaxppgError(f"--time {seconds}: must be a positive number of seconds")
+    if seconds is None and spp is None:
+        return scene.description.spp
+    return spp
+
+
+def run_stats(scene, integrator, settings, spp, compile_seconds, render_seconds, nee, seed, rays):
+    """The stats JSON fields common to both integrators (DESIGN.md's contract)."""
+    return {
+        "scene": scene.description.path, "integrator": integrator, "spp": spp,
+        "width": scene.width, "height": scene.height, "compile_seconds": compile_seconds,
+        "render_seconds": render_seconds,
+        "paths_per_second": spp * scene.width * scene.height / max(render_seconds, 1e-9),
+        "device": device_name(), "nee": nee, "seed": seed, "max_depth": settings.max_depth,
+        "rr_depth": settings.rr_depth, "rays": rays, "triangles": scene.num_triangles,
+    }
+
+
 def device_name() -> str:
     dev = jax.devices()[0]
     return f"{dev.platform}:{dev.device_kind}"
@@ -70,12 +94,7 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     with neither, the scene's sampler ``sample_count``.
     """
     settings = path_settings(scene, nee)
-    if seconds is None and spp is None:
-        spp = scene.description.spp
-    if spp is not None and spp < 1:
-        raise JaxppgError(f"--spp {spp}: must be at least 1")
-    if seconds is not None and not seconds > 0:
-        raise JaxppgError(f"--time {seconds}: must be a positive number of seconds")
+    spp = sample_budget(scene, spp, seconds)
     width, height = scene.width, scene.height
     m = samples_per_launch(width * height, None if seconds is not None else spp)
     film = film_ops.empty_film(width * height)
@@ -102,14 +121,7 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     image = np.asarray(film_ops.to_image(film_ops.mean(film), width, height))
     render_seconds = time.perf_counter() - t0
     bar.close()
-    done_spp = launches * m
-    stats = {
-        "scene": scene.description.path, "integrator": "path", "spp": done_spp,
-        "width": width, "height": height, "compile_seconds": compile_seconds,
-        "render_seconds": render_seconds,
-        "paths_per_second": done_spp * width * height / max(render_seconds, 1e-9),
-        "device": device_name(), "nee": nee, "seed": seed,
-        "max_depth": settings.max_depth, "rr_depth": settings.rr_depth,
-        "rays": int(sum(int(r) for r in rays)), "triangles": scene.num_triangles, "rejected_samples": int(film.rejected),
-    }
+    stats = run_stats(scene, "path", settings, launches * m, compile_seconds, render_seconds,
+                      nee, seed, int(sum(int(r) for r in rays)))
+    stats["rejected_samples"] = int(film.rejected)
     return image, stats, film

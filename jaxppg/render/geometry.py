@@ -1,6 +1,7 @@
 """Surface interactions: what the path tracer knows about a ray's hit point."""
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .. import vecmath
@@ -18,18 +19,24 @@ def surface_at(tris, hit) -> Surface:
     """Interpolate the hit of ``accel.intersect`` on triangles ``tris`` (a ``Triangles``).
 
     p = p0 + b1 e1 + b2 e2 (from barycentrics, more accurate than o + t d);
-    ns = normalize((1 - b1 - b2) n0 + b1 n1 + b2 n2).
+    ns = normalize((1 - b1 - b2) n0 + b1 n1 + b2 n2), or ng when the scene's vertex normals
+    are all face normals (``tris.flat``: the same to float32 rounding, without 9 gathers).
     """
     valid = hit.prim >= 0
     prim = jnp.where(valid, hit.prim, 0)
     b1, b2 = hit.b1, hit.b2
     b0 = 1.0 - b1 - b2
-    p0, e1, e2 = tris.p0[:, prim], tris.e1[:, prim], tris.e2[:, prim]
+    p0, e1, e2 = (vecmath.take(a, prim) for a in (tris.p0, tris.e1, tris.e2))
     p = p0 + b1 * e1 + b2 * e2
-    ng = tris.ng[:, prim]
-    ns = vecmath.normalize(b0 * tris.n0[:, prim] + b1 * tris.n1[:, prim] + b2 * tris.n2[:, prim])
-    ns = jnp.where(vecmath.dot(ns, ns) > 0, ns, ng)
+    ng = vecmath.take(tris.ng, prim)
+    ns = jax.lax.cond(tris.flat, lambda *_: ng, _shading_normal, tris, prim, b0, b1, b2, ng)
     return Surface(p=p, ng=ng, ns=ns, prim=prim, valid=valid)
+
+
+def _shading_normal(tris, prim, b0, b1, b2, ng):
+    n0, n1, n2 = (vecmath.take(a, prim) for a in (tris.n0, tris.n1, tris.n2))
+    ns = vecmath.normalize(b0 * n0 + b1 * n1 + b2 * n2)
+    return jnp.where(vecmath.dot(ns, ns) > 0, ns, ng)
 
 
 def spawn(p, ng, direction):

@@ -8,10 +8,12 @@ shading point: for a triangle, ``pmf / area · d² / |cos θ_light|``.
 """
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .. import vecmath
+from . import warp
 
 
 class Lights(NamedTuple):
@@ -74,21 +76,19 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point) -> EmitterSample:
     # uniform point on the triangle: b1 = 1 - sqrt(u0), b2 = u1 sqrt(u0)
     su = jnp.sqrt(u_point[0])
     b1, b2 = 1.0 - su, u_point[1] * su
-    q = tris.p0[:, tri] + b1 * tris.e1[:, tri] + b2 * tris.e2[:, tri]
+    q = vecmath.take(tris.p0, tri) + b1 * vecmath.take(tris.e1, tri) + b2 * vecmath.take(tris.e2, tri)
     to_light = q - p
     dist2 = vecmath.dot(to_light, to_light)
     dist = jnp.sqrt(dist2)
     d_tri = to_light / jnp.where(dist > 0, dist, 1.0)
-    cos_light = -vecmath.dot(tris.ng[:, tri], d_tri)
+    cos_light = -vecmath.dot(vecmath.take(tris.ng, tri), d_tri)
     pdf_tri = lights.pmf_per_area[tri] * dist2 / jnp.where(jnp.abs(cos_light) > 0, jnp.abs(cos_light), 1.0)
     emits = (cos_light > 0) & (dist > 0) & (lights.pmf_per_area[tri] > 0)
-    le_tri = jnp.where(emits, tris.radiance[:, tri], 0.0)
+    le_tri = jnp.where(emits, vecmath.take(tris.radiance, tri), 0.0)
     pdf_tri = jnp.where(emits, pdf_tri, 0.0)
-    # uniform direction on the sphere
-    z = 1.0 - 2.0 * u_point[0]
-    r = jnp.sqrt(jnp.maximum(0.0, 1.0 - z * z))
-    phi = 2.0 * jnp.pi * u_point[1]
-    d_env = jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), z])
+    # uniform direction on the sphere (skipped without an environment: never chosen then)
+    d_env = jax.lax.cond(lights.env_pmf > 0, warp.uniform_sphere,
+                         lambda u: jnp.zeros((3,) + u.shape[1:], u.dtype), u_point)
     pdf_env = lights.env_pmf / (4.0 * jnp.pi)
     le_env = jnp.broadcast_to(lights.env_radiance[:, None], (3, n))
     return EmitterSample(direction=jnp.where(choose_env, d_env, d_tri),
@@ -100,12 +100,12 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point) -> EmitterSample:
 def hit_emission(tris, surface, direction):
     """Radiance emitted by the hit surfaces back along ``-direction`` (one-sided: towards +ns)."""
     front = vecmath.dot(surface.ns, direction) < 0
-    return jnp.where(surface.valid & front, tris.radiance[:, surface.prim], 0.0)
+    return jnp.where(surface.valid & front, vecmath.take(tris.radiance, surface.prim), 0.0)
 
 
-def hit_emitter_pdf(lights: Lights, tris, surface, direction, distance):
+def hit_emitter_pdf(lights: Lights, surface, direction, distance):
     """Solid-angle density with which NEE would have sampled the hit point (for MIS)."""
-    cos_light = jnp.abs(vecmath.dot(tris.ng[:, surface.prim], direction))
+    cos_light = jnp.abs(vecmath.dot(surface.ng, direction))
     pdf = lights.pmf_per_area[surface.prim] * distance ** 2 / jnp.where(cos_light > 0, cos_light, 1.0)
     return jnp.where(surface.valid & (cos_light > 0), pdf, 0.0)
 

@@ -14,6 +14,7 @@ reference (survival clamp(max β, 0.1, 0.99) before the tree is built, 0.99 afte
 first ``record_vertices`` vertices of every path are kept for training
 (`jaxppg.guiding.records`).
 """
+from functools import partial
 from typing import NamedTuple, Optional
 
 import jax
@@ -63,15 +64,15 @@ def _hash32(x):
     return x ^ (x >> 16)
 
 
-def _uniforms(key, depth, index, dims):
+def _uniforms(seed, depth, index, dims):
     """``[dims, N]`` uniforms in [0, 1) for bounce ``depth``: a counter-based hash of the path
     ids ``index [N]`` (uint32), keyed per (seed, depth, dimension).
 
     With s = H(seed ⊕ H(dims·depth + k + 1)) for dimension k, u = H(H(i ⊕ s) + s) / 2³²
-    (top 24 bits). Deterministic per key, and about 20x cheaper on the CPU than drawing the
-    same numbers with threefry.
+    (top 24 bits), ``seed`` a uint32 drawn from the path tracer's key. Deterministic per key
+    and independent of the lane order (so compaction does not change the image); about 20x
+    cheaper on the CPU than threefry.
     """
-    seed = jax.random.bits(key, dtype=jnp.uint32)
     counter = (depth * dims).astype(jnp.uint32) + jnp.arange(1, dims + 1, dtype=jnp.uint32)
     salt = _hash32(seed ^ _hash32(counter))[:, None]
     bits = _hash32(_hash32(index[None, :] ^ salt) + salt)
@@ -85,8 +86,19 @@ def power_heuristic(pdf_a, pdf_b):
     return jnp.where(denominator > 0, a2 / jnp.where(denominator > 0, denominator, 1.0), 0.0)
 
 
-def _bsdf_sample(mats, mid, frame, wi, u):
-    bs = bsdf.sample(mats, mid, wi, u[0], u[1:3])
+def _emission(tris, s, d, env_radiance):
+    """Radiance ``[3, N]`` found along ``d``: the hit area light's, or the environment's."""
+    return jnp.where(s.valid, lights.hit_emission(tris, s, d), env_radiance[:, None])
+
+
+def _local_frame(tris, s, d):
+    """The shading frame ``(s, t, n)`` at surface ``s``, ``wi = -d`` in it, the material id."""
+    frame = (*vecmath.orthonormal_basis(s.ns), s.ns)
+    return frame, vecmath.to_local(-d, *frame), tris.material[s.prim]
+
+
+def _bsdf_sample(g, frame, wi, u):
+    bs = bsdf.sample_at(g, wi, u[0], u[1:3])
     return mixture.VertexSample(direction=vecmath.to_world(bs.wo, *frame), weight=bs.weight,
                                 pdf=bs.pdf, delta=bs.delta, f_cos=bs.weight * bs.pdf,
                                 p_bsdf=bs.pdf, p_guide=jnp.zeros_like(bs.pdf),
@@ -105,21 +117,22 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
     tris, mats, lt = scene.tris, scene.materials, scene.lights
     n = state.alive.shape[0]
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
-    u = vecmath.materialize(_uniforms(key, state.depth, index, 10))
+    u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
+                     state.depth, index)
     d = state.direction
     hit = accel.intersect(scene.accel, state.origin, d, jnp.full((n,), jnp.inf))
     rays = state.rays + jnp.sum(state.alive, dtype=jnp.int32)
-    s = surface_at(tris, hit)
+    s = vecmath.once(surface_at, tris, hit)
     rec = state.records
     nee_on = settings.nee if guide is None else (settings.nee & guide.nee_on)
 
     # Emission found by the sampled direction: a hit area light, or the environment on a miss.
     show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
-    emitted = jnp.where(s.valid, lights.hit_emission(tris, s, d), lt.env_radiance[:, None])
+    emitted = vecmath.once(_emission, tris, s, d, lt.env_radiance)
     mis_weighted = jnp.zeros((n,), bool)
     w_emit = 1.0
     if settings.nee:
-        light_pdf = jnp.where(s.valid, lights.hit_emitter_pdf(lt, tris, s, d, hit.t),
+        light_pdf = jnp.where(s.valid, lights.hit_emitter_pdf(lt, s, d, hit.t),
                               lights.env_emitter_pdf(lt))
         mis_weighted = ~state.prev_delta & nee_on
         w_emit = jnp.where(mis_weighted, power_heuristic(state.prev_pdf, light_pdf), 1.0)
@@ -130,22 +143,18 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
 
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
     active = state.alive & s.valid & depth_ok
-    frame = (*vecmath.orthonormal_basis(s.ns), s.ns)
-    wi = vecmath.to_local(-d, *frame)
-    mid = tris.material[s.prim]
-    s, frame, wi, mid = vecmath.materialize((s, frame, wi, mid))
+    frame, wi, mid = vecmath.once(_local_frame, tris, s, d)
+    g = bsdf.gather(mats, mid) if guide is None else None
     leaf = None if guide is None else mixture.sdtree.leaf_index(guide.tree, s.p)[0]
 
     if settings.nee:
-        em = lights.sample_emitter(lt, tris, s.p, u[0], u[1:3])
-        em = vecmath.materialize(em)
-        wo = vecmath.to_local(em.direction, *frame)
-        f = bsdf.evaluate(mats, mid, wi, wo)
+        em = vecmath.once(lights.sample_emitter, lt, tris, s.p, u[0], u[1:3])
+        wo = vecmath.once(vecmath.to_local, em.direction, *frame)
         if guide is None:
-            p_dir = bsdf.pdf(mats, mid, wi, wo)
+            f, p_dir = bsdf.eval_pdf_at(g, wi, wo)
         else:
+            f = bsdf.evaluate(mats, mid, wi, wo)
             p_dir = mixture.mis_pdf(guide, mats, mid, leaf, wi, wo, em.direction)
-        f, p_dir = vecmath.materialize((f, p_dir))
         usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
         shadow_origin = spawn(s.p, s.ng, em.direction)
         tmax = jnp.where(usable, em.distance * (1.0 - SHADOW_EPSILON), 0.0)
@@ -159,10 +168,10 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
             rec = records.credit(rec, state.depth, direct)
 
     if guide is None:
-        vs = _bsdf_sample(mats, mid, frame, wi, u[3:6])
+        vs = vecmath.once(_bsdf_sample, g, frame, wi, u[3:6])
     else:
-        vs = mixture.sample(guide, mats, mid, leaf, frame, wi, u[6], u[3], u[4:6], u[7:9])
-    vs = vecmath.materialize(vs)
+        vs = vecmath.once(lambda *a: mixture.sample(guide, *a), mats, mid, leaf, frame, wi,
+                          u[6], u[3], u[4:6], u[7:9])
     throughput = state.throughput * vs.weight
     if rec is not None:
         rec = records.write_vertex(rec, state.depth, active & (vs.pdf > 0), s.p, vs, throughput)
@@ -186,10 +195,7 @@ def _compact(state: _State) -> _State:
     pos = jnp.where(state.alive, live - 1, live[-1] + lane - live)
     perm = jnp.zeros(n, jnp.int32).at[pos].set(lane, unique_indices=True)
 
-    def take(x):   # row by row: an [N] gather per row keeps the [3, N] layout
-        return x[perm] if x.ndim == 1 else jnp.stack([r[perm] for r in x])
-
-    return state._replace(**{f: take(getattr(state, f)) for f in _LANE_FIELDS})
+    return state._replace(**{f: vecmath.take(getattr(state, f), perm) for f in _LANE_FIELDS})
 
 
 _LANE_FIELDS = ("origin", "direction", "throughput", "radiance", "alive", "prev_pdf",
@@ -198,20 +204,29 @@ _LANE_FIELDS = ("origin", "direction", "throughput", "radiance", "alive", "prev_
 
 def _compacted_bounce(scene, settings, key, state: _State) -> _State:
     """One bounce of the live paths only: they are packed first, so it runs on the
-    ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail."""
-    chunks = (jnp.sum(state.alive, dtype=jnp.int32) + CHUNK - 1) // CHUNK
+    ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail.
 
-    def chunk(c, st):
-        lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(st, f), c * CHUNK, CHUNK, axis=-1)
+    A ``scan`` over the chunks reads each from the (read-only) batch and stacks the new
+    chunks as its output, so no chunk write copies the whole batch."""
+    n = state.alive.shape[0]
+    count = n // CHUNK
+    live = jnp.sum(state.alive, dtype=jnp.int32)
+
+    def chunk(rays, c):
+        lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
                  for f in _LANE_FIELDS}
-        out = _bounce(scene, settings, None, key, st._replace(**lanes))
-        back = {f: jax.lax.dynamic_update_slice_in_dim(getattr(st, f), getattr(out, f),
-                                                        c * CHUNK, axis=-1)
-                for f in _LANE_FIELDS}
-        return st._replace(rays=out.rays, **back)
+        sub = state._replace(rays=rays, **lanes)
 
-    state = jax.lax.fori_loop(0, chunks, chunk, state)
-    return _compact(state._replace(depth=state.depth + 1))
+        def traced(sub):
+            out = _bounce(scene, settings, None, key, sub)
+            return out.rays, {f: getattr(out, f) for f in _LANE_FIELDS}
+
+        return jax.lax.cond(c * CHUNK < live, traced, lambda sub: (sub.rays, lanes), sub)
+
+    rays, out = jax.lax.scan(chunk, state.rays, jnp.arange(count, dtype=jnp.int32))
+    # [count, ..., CHUNK] -> [..., N]
+    out = {f: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n) for f, x in out.items()}
+    return _compact(state._replace(depth=state.depth + 1, rays=rays, **out))
 
 
 def trace(scene, settings: PathSettings, key, origin, direction, guide=None):

@@ -24,6 +24,7 @@ class Triangles(NamedTuple):
     n2: jnp.ndarray
     material: jnp.ndarray  # [T] int32 index into the material table
     radiance: jnp.ndarray  # [3, T] area emission (zeros for non-emissive triangles)
+    flat: jnp.ndarray      # [] bool: all vertex normals equal the face normals (to 1e-6)
 
 
 class SceneArrays(NamedTuple):
@@ -59,6 +60,13 @@ def _soa(a):
     return jnp.asarray(np.ascontiguousarray(np.asarray(a, np.float32).T))
 
 
+def _flat(ng, n0, n1, n2, order, tolerance=1e-6):
+    """Whether every shading normal is its triangle's face normal, so that the renderer can
+    skip interpolating them (`geometry.surface_at`)."""
+    return bool(all(np.abs(np.asarray(n, np.float64)[order] - ng).max(initial=0.0) <= tolerance
+                    for n in (n0, n1, n2)))
+
+
 def build_scene(description) -> Scene:
     """Build the BVH and the device arrays for a `SceneDescription`."""
     d = description
@@ -79,7 +87,7 @@ def build_scene(description) -> Scene:
                      n0=_soa(np.asarray(d.n0)[order]), n1=_soa(np.asarray(d.n1)[order]),
                      n2=_soa(np.asarray(d.n2)[order]),
                      material=jnp.asarray(np.asarray(d.material)[order], jnp.int32),
-                     radiance=_soa(radiance))
+                     radiance=_soa(radiance), flat=jnp.asarray(_flat(ng, d.n0, d.n1, d.n2, order)))
     arrays = SceneArrays(accel=bvh, tris=tris, materials=bsdf.pack_materials(d.bsdfs),
                          lights=lights.make_lights(0.5 * double_area, radiance, d.env_radiance, radius),
                          camera=camera.make_camera(d.camera))

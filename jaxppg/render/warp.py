@@ -6,13 +6,16 @@ the triangle warp).
 """
 import jax.numpy as jnp
 
+from ..vecmath import sincos_2pi
+
 INV_PI = 1.0 / jnp.pi
 
 
-def _ring(z, phi):
-    """The unit vector with height ``z`` and azimuth ``phi``."""
+def _ring(z, turns):
+    """The unit vector with height ``z`` and azimuth ``2π · turns``."""
     r = jnp.sqrt(jnp.maximum(1.0 - z * z, 0.0))
-    return jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), z])
+    cos_phi, sin_phi = sincos_2pi(turns)
+    return jnp.stack([r * cos_phi, r * sin_phi, z])
 
 
 def cosine_hemisphere(u):
@@ -20,10 +23,9 @@ def cosine_hemisphere(u):
 
     Density ``cos θ / π`` on z > 0.
     """
-    r2 = u[0]
-    r = jnp.sqrt(r2)
-    phi = 2.0 * jnp.pi * u[1]
-    return jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), jnp.sqrt(jnp.maximum(1.0 - r2, 0.0))])
+    r = jnp.sqrt(u[0])
+    cos_phi, sin_phi = sincos_2pi(u[1])
+    return jnp.stack([r * cos_phi, r * sin_phi, jnp.sqrt(jnp.maximum(1.0 - u[0], 0.0))])
 
 
 def cosine_hemisphere_pdf(v):
@@ -33,7 +35,7 @@ def cosine_hemisphere_pdf(v):
 
 def uniform_sphere(u):
     """z = 1 − 2u₀, φ = 2πu₁ (Archimedes): density 1 / 4π."""
-    return _ring(1.0 - 2.0 * u[0], 2.0 * jnp.pi * u[1])
+    return _ring(1.0 - 2.0 * u[0], u[1])
 
 
 def uniform_sphere_pdf(v):
@@ -43,7 +45,7 @@ def uniform_sphere_pdf(v):
 
 def uniform_hemisphere(u):
     """z = u₀, φ = 2πu₁: density 1 / 2π on z ≥ 0."""
-    return _ring(u[0], 2.0 * jnp.pi * u[1])
+    return _ring(u[0], u[1])
 
 
 def uniform_hemisphere_pdf(v):
