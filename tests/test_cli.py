@@ -1,5 +1,6 @@
 """The command line: outputs, stats contract, and one clear message for each kind of bad input."""
 import json
+import os
 import subprocess
 import sys
 
@@ -23,6 +24,9 @@ def test_render_writes_exr_png_and_stats(tmp_path):
     assert STATS_KEYS <= set(data)
     assert (data["spp"], data["width"], data["height"], data["integrator"]) == (4, 16, 16, "path")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["box.exr", "box.png", "stats.json"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert all(p.stat().st_mode & 0o777 == 0o666 & ~umask for p in tmp_path.iterdir())
 
 
 def test_guided_render_writes_per_iteration_stats(tmp_path):
