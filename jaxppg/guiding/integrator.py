@@ -40,12 +40,9 @@ class GuidedRender(NamedTuple):
     tree: sdtree.SDTree    # the SD-tree after the last build
 
 
-class _Learned:
+def learned_payload(capacity):
     """The per-leaf payload: θ and its per-leaf Adam state (children inherit it on a split)."""
-
-    @staticmethod
-    def new(capacity):
-        return (jnp.zeros((capacity,), jnp.float32), alpha.init_state(capacity))
+    return jnp.zeros((capacity,), jnp.float32), alpha.init_state(capacity)
 
 
 def selection_probabilities(tree, params: GuidingParameters):
@@ -116,7 +113,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     width, height = scene.width, scene.height
     m = params.spp_per_pass
     config = tree_config or sdtree.SDTreeConfig()
-    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config, _Learned.new(config.spatial_capacity))
+    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config, learned_payload(config.spatial_capacity))
     root = jax.random.key(seed)
     film = film_ops.empty_film(width * height)
 
