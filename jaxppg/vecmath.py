@@ -69,6 +69,16 @@ def take(table, index):
     return jnp.stack([row[index] for row in table])
 
 
+def live_first(mask):
+    """The permutation ``perm [N]`` that puts the lanes where ``mask`` holds first, both parts
+    in their original order (a stable partition): ``take(x, perm)`` packs them."""
+    n = mask.shape[0]
+    live = jnp.cumsum(mask.astype(jnp.int32))
+    lane = jnp.arange(n, dtype=jnp.int32)
+    pos = jnp.where(mask, live - 1, live[-1] + lane - live)
+    return jnp.zeros(n, jnp.int32).at[pos].set(lane, unique_indices=True)
+
+
 def sincos_2pi(u):
     """``(cos 2πu, sin 2πu)`` for ``u`` in [0, 1], as vectorisable polynomials (XLA's CPU
     sin and cos cost ~4 ns each): with q = round(4u) and x = (4u − q) π/2 ∈ [−π/4, π/4],

@@ -12,7 +12,8 @@ out, as the reference does: NEE covers it).
 
 Local radiance per channel = later radiance / throughput (0 where throughput·p_final < 1e-4,
 the reference's cut-off); the recorded scalar is its channel average L, the D-tree gets
-(L / p_final)·weight, and α trains on F = L · mean(f·cos).
+(L / p_final)·weight, and α trains on F = the channel average of local radiance · f·cos (as
+the reference's ``product``).
 """
 from typing import NamedTuple
 
@@ -67,9 +68,11 @@ def write_vertex(rec: VertexRecords, index, active, position, sample, throughput
 
 
 def credit(rec: VertexRecords, before, contribution) -> VertexRecords:
-    """Credit ``contribution [3, N]`` to the vertices with index < ``before`` (traced, ≥ 0)."""
-    slot = jnp.clip(before, 0, rec.credit.shape[0] - 1)
-    return rec._replace(credit=rec.credit.at[slot].add(contribution))
+    """Credit ``contribution [3, N]`` to the vertices with index < ``before`` (≥ 0; a traced
+    scalar or one index per path ``[N]``): path n's contribution goes to its own slot only."""
+    slot = jnp.clip(jnp.broadcast_to(before, contribution.shape[1:]), 0, rec.credit.shape[0] - 1)
+    at_slot = jnp.arange(rec.credit.shape[0])[:, None, None] == slot[None, None, :]
+    return rec._replace(credit=rec.credit + jnp.where(at_slot, contribution[None], 0.0))
 
 
 class Training(NamedTuple):
@@ -95,7 +98,7 @@ def training_data(rec: VertexRecords, record_weight) -> Training:
     has_pdf = rec.valid & (rec.pdf > 0)
     irradiance = jnp.where(has_pdf, radiance / jnp.where(has_pdf, rec.pdf, 1.0), 0.0)
     ok = has_pdf & jnp.isfinite(irradiance) & jnp.isfinite(radiance)
-    product = jnp.where(ok, radiance * vecmath.mean3(jnp.moveaxis(rec.f_cos, 1, 0)), 0.0)
+    product = jnp.where(ok, vecmath.mean3(jnp.moveaxis(local * rec.f_cos, 1, 0)), 0.0)
     selection = SelectionSamples(leaf=_flat(rec.leaf), weight=_flat(jnp.where(ok, record_weight, 0.0)),
                                  product=_flat(product), sample_pdf=_flat(rec.pdf),
                                  p_bsdf=_flat(rec.p_bsdf), p_guide=_flat(rec.p_guide))

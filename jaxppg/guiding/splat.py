@@ -39,11 +39,13 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from .. import vecmath
 from ..errors import JaxppgError
 from .directions import ONE_MINUS, to_square
 from .sdtree import leaf_of, quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
+CHUNK = 1 << 12   # records per chunk of an energy splat
 
 
 def _overlap(a0, a1, b0, b1):
@@ -167,13 +169,16 @@ def _dir_record(pool, root, uv, energy, active, directional_filter, key):
 
 
 def _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key):
-    """Add weight to spatial ``leaf`` and splat energy into its building D-tree."""
-    s_cap = tree.s_child.shape[0]
-    bw = tree.build_weight.at[jnp.where(active, leaf, s_cap)].add(
-        jnp.where(active, weight, 0.0), mode="drop")
-    pool = _dir_record(tree.building, tree.build_root[leaf], uv, energy, active,
-                       directional_filter, key)
-    return tree._replace(build_weight=bw, building=pool)
+    """Add ``weight`` to spatial ``leaf`` (unless None) and splat ``energy`` into its building
+    D-tree (unless ``directional_filter`` is None)."""
+    if weight is not None:
+        s_cap = tree.s_child.shape[0]
+        tree = tree._replace(build_weight=tree.build_weight.at[jnp.where(active, leaf, s_cap)].add(
+            jnp.where(active, weight, 0.0), mode="drop"))
+    if directional_filter is None:
+        return tree
+    return tree._replace(building=_dir_record(tree.building, tree.build_root[leaf], uv, energy,
+                                              active, directional_filter, key))
 
 
 def _leaf_extent(tree, leaf):
@@ -218,8 +223,8 @@ def _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key):
         descend = visit & (ov > 0) & (ch >= 0)
         emit = visit & (ov > 0) & (ch < 0)
         frac = ov * inv_vol
-        t = _leaf_record(t, node, uv, energy * frac, weight * frac, emit, directional_filter,
-                         jax.random.fold_in(key, it))
+        t = _leaf_record(t, node, uv, energy * frac, None if weight is None else weight * frac,
+                         emit, directional_filter, jax.random.fold_in(key, it))
         # after visiting `node` without descending (or on climbing into it): its sibling, or up
         leave = (visit & ~descend) | (~done & climb)
         at_start = node == start
@@ -237,6 +242,34 @@ def _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key):
     return jax.lax.while_loop(cond, body, init)[0]
 
 
+def _spatial_record(tree, p, uv, energy, weight, active, spatial_filter, directional_filter, key):
+    """The spatial filter (``p`` already jittered for ``stochastic``), then the leaf records."""
+    if spatial_filter == "box":
+        return _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key)
+    return _leaf_record(tree, leaf_of(tree, p), uv, energy, weight, active, directional_filter, key)
+
+
+def _record_energy(tree, p, uv, energy, carries, spatial_filter, directional_filter, key):
+    """Splat the energy of the records where ``carries`` holds, CHUNK at a time: they are
+    packed first and only the chunks holding them are walked, so the records without energy
+    (most of them when light is hard to find) cost nothing, and each chunk's box-filter walk
+    runs only as long as its own longest one."""
+    n = carries.shape[0]
+    size = min(CHUNK, n)
+    perm = vecmath.live_first(carries)
+    pad = lambda a: jnp.pad(vecmath.take(a, perm), [(0, 0)] * (a.ndim - 1) + [(0, (-n) % size)])
+    p, uv, energy = pad(p), pad(uv), pad(energy)
+    live = jnp.sum(carries, dtype=jnp.int32)
+
+    def chunk(c, tree):
+        lanes = [jax.lax.dynamic_slice_in_dim(a, c * size, size, axis=-1) for a in (p, uv, energy)]
+        active = c * size + jnp.arange(size, dtype=jnp.int32) < live
+        return _spatial_record(tree, *lanes, None, active, spatial_filter, directional_filter,
+                               jax.random.fold_in(key, c))
+
+    return jax.lax.fori_loop(0, (live + size - 1) // size, chunk, tree)
+
+
 @partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
 def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter):
     energy = value * weight
@@ -249,15 +282,13 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter):
     p = to_cube(tree, jnp.where(valid[None, :], x, 0.0))
     uv = to_square(jnp.where(valid[None, :], w, 0.0))
     k_s, k_d = jax.random.split(key)
-    if spatial_filter == "box":
-        tree = _spatial_box(tree, p, uv, energy, weight, valid, directional_filter, k_d)
-    else:
-        if spatial_filter == "stochastic":
-            ext = _leaf_extent(tree, leaf_of(tree, p))
-            j = _spatial_footprint(p, ext) + ext * jax.random.uniform(k_s, p.shape, jnp.float32)
-            p = jnp.clip(j, 0.0, ONE_MINUS)
-        tree = _leaf_record(tree, leaf_of(tree, p), uv, energy, weight, valid,
-                            directional_filter, k_d)
+    if spatial_filter == "stochastic":
+        ext = _leaf_extent(tree, leaf_of(tree, p))
+        j = _spatial_footprint(p, ext) + ext * jax.random.uniform(k_s, p.shape, jnp.float32)
+        p = jnp.clip(j, 0.0, ONE_MINUS)
+    tree = _spatial_record(tree, p, uv, energy, weight, valid, spatial_filter, None, k_d)
+    tree = _record_energy(tree, p, uv, energy, valid & (energy > 0), spatial_filter,
+                          directional_filter, k_d)
     return tree, rejected
 
 

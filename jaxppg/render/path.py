@@ -189,12 +189,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
 
 def _compact(state: _State) -> _State:
     """The same paths, live ones first (a stable partition of the lanes by ``alive``)."""
-    n = state.alive.shape[0]
-    live = jnp.cumsum(state.alive.astype(jnp.int32))
-    lane = jnp.arange(n, dtype=jnp.int32)
-    pos = jnp.where(state.alive, live - 1, live[-1] + lane - live)
-    perm = jnp.zeros(n, jnp.int32).at[pos].set(lane, unique_indices=True)
-
+    perm = vecmath.live_first(state.alive)
     return state._replace(**{f: vecmath.take(getattr(state, f), perm) for f in _LANE_FIELDS})
 
 
