@@ -80,8 +80,8 @@ def test_guided_bundled_scenes_match_mitsuba(name, preset, nee):
 
 
 def mean_learned_alpha(result):
-    trained = [it["mean_bsdf_fraction"] for it in result.stats["iterations"][1:-1]]
-    return trained[-1]
+    """Mean α over the final iteration's guided vertices: α after all the learning."""
+    return result.stats["iterations"][-1]["mean_bsdf_fraction"]
 
 
 def test_learned_alpha_rises_on_near_specular_metal_under_a_large_light():
@@ -89,13 +89,12 @@ def test_learned_alpha_rises_on_near_specular_metal_under_a_large_light():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 0.566 at 64², 1024 spp on 2026-12-13: α rises "
-                   "where the reference's falls; open in issue 4")
 def test_learned_alpha_falls_on_diffuse_box_with_a_small_light_and_no_nee():
     """Only records whose path later reached the light (F > 0) train α, and with a small light
-    and NEE off they are rare: at 32×32 and 128 spp α moves by < 0.01. The reference needs
-    ~1024 spp at 128×128 before guiding pays off here, so this runs at a real budget."""
-    assert mean_learned_alpha(guided("cornell-box-small-light", 1024, nee="never", res=64)) < 0.45
+    and NEE off they are rare; the guide must also first resolve the light within each leaf.
+    The reference needs ~1024 spp at 128×128 before guiding pays off here, and so does α:
+    it rises while the guide is blurred (0.53 at 64 spp here), then falls (about 4 minutes)."""
+    assert mean_learned_alpha(guided("cornell-box-small-light", 1024, nee="never", res=128)) < 0.45
 
 
 def test_huge_radiance_and_tiny_light_stay_finite(tmp_path):
@@ -107,5 +106,5 @@ def test_huge_radiance_and_tiny_light_stay_finite(tmp_path):
     scene = jaxppg.load_scene(path, res="16")
     result = render_ppg(scene, parameters.resolve("improved"), spp=16, nee="never")
     assert np.all(np.isfinite(result.image)) and np.all(np.isfinite(result.variance))
-    for leaf in (result.tree.sampling.sums, result.tree.payload[0]):
+    for leaf in (result.tree.sampling.sums, result.tree.payload.theta):
         assert np.all(np.isfinite(np.asarray(leaf)))

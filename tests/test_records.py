@@ -11,7 +11,6 @@ import pytest
 
 from estimates import load
 from jaxppg.guiding import records, sdtree
-from jaxppg.guiding.integrator import learned_payload
 from jaxppg.guiding.mixture import Guide
 from jaxppg.render.camera import generate_rays
 from jaxppg.render.driver import path_settings
@@ -38,7 +37,7 @@ def _furnace_records(tmp_path, nee, guided, spp=64, seed=1):
     scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, max_depth=str(MAX_DEPTH))
     settings = path_settings(scene, nee)._replace(record_vertices=MAX_DEPTH - 1)
     config = sdtree.SDTreeConfig(spatial_capacity=15, dir_capacity=64)
-    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config, learned_payload(15))
+    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
     guide = Guide(tree=tree, alpha=jnp.full((15,), 0.5), built=jnp.asarray(guided),
                   nee_on=jnp.asarray(nee == "always"))
     n = scene.width * scene.height * spp

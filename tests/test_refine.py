@@ -62,9 +62,10 @@ def test_empty_tree_refines_to_the_uniform_depth_4_tree():
 # ---------------------------------------------------------------- spatial splits
 def test_spatial_splits_repeat_halve_weights_and_copy_state():
     tree = fresh()
+    adam = tree.payload.adam[0]
+    adam = adam._replace(nu=adam.nu.at[0].set(0.25), count=adam.count.at[0].set(5))
     payload = tree.payload._replace(theta=tree.payload.theta.at[0].set(0.7),
-                                    adam_v=tree.payload.adam_v.at[0].set(0.25),
-                                    steps=tree.payload.steps.at[0].set(5))
+                                    adam=(adam,) + tuple(tree.payload.adam[1:]))
     tree = sdtree.with_payload(tree, payload)
     tree = tree._replace(build_weight=tree.build_weight.at[0].set(1000.0),
                          samp_weight=tree.samp_weight.at[0].set(3.0))
@@ -77,8 +78,8 @@ def test_spatial_splits_repeat_halve_weights_and_copy_state():
     ext = (np.asarray(out.s_hi) - np.asarray(out.s_lo))[:, leaves]
     np.testing.assert_allclose(ext, np.array([[0.25], [0.5], [0.5]]) * np.ones((1, 16)))  # x, y, z, x
     np.testing.assert_allclose(np.asarray(out.payload.theta)[leaves], 0.7)
-    np.testing.assert_allclose(np.asarray(out.payload.adam_v)[leaves], 0.25)
-    np.testing.assert_array_equal(np.asarray(out.payload.steps)[leaves], 5)
+    np.testing.assert_allclose(np.asarray(out.payload.adam[0].nu)[leaves], 0.25)
+    np.testing.assert_array_equal(np.asarray(out.payload.adam[0].count)[leaves], 5)
     np.testing.assert_array_equal(np.asarray(out.samp_root)[leaves], 0)
     # the boxes tile the cube
     assert np.prod(ext, axis=0).sum() == pytest.approx(1.0)

@@ -12,8 +12,8 @@ Cycle per iteration k (PPG-SPEC §2)::
         tree = build(tree)
 """
 from . import directions, inspect, refine, sdtree, splat
-from .sdtree import SDTree, SDTreeConfig, Selection, leaf_index, new, pdf, sample, with_payload
+from .sdtree import SDTree, SDTreeConfig, leaf_index, new, pdf, sample, with_payload
 from .splat import record
 
 __all__ = ["directions", "inspect", "refine", "sdtree", "splat", "SDTree", "SDTreeConfig",
-           "Selection", "leaf_index", "new", "pdf", "sample", "with_payload", "record"]
+           "leaf_index", "new", "pdf", "sample", "with_payload", "record"]

@@ -14,7 +14,7 @@ the chain rule through the sigmoid supplies α(1 − α), and the L2 term 0.005 
 α and 1 − α are formed as exp(log_sigmoid(±θ)), so their derivatives stay accurate where
 α rounds to 0 or 1 in float32 (θ near the clamp ±20).
 """
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -100,6 +100,17 @@ def optimizer():
 def init_state(num_leaves: int):
     """Per-leaf Adam state: its own step count and moments for every leaf."""
     return jax.vmap(optimizer().init)(jnp.zeros((num_leaves,), jnp.float32))
+
+
+class LeafState(NamedTuple):
+    """The SD-tree's per-leaf payload: θ and its Adam state (children inherit both on a split)."""
+    theta: jnp.ndarray   # float32 [S]
+    adam: Any            # optax Adam state of every leaf: step counts [S] and moments [S]
+
+
+def new_leaf_state(num_leaves: int) -> LeafState:
+    """θ = 0 (α = ½) and fresh Adam state for ``num_leaves`` spatial nodes."""
+    return LeafState(theta=jnp.zeros((num_leaves,), jnp.float32), adam=init_state(num_leaves))
 
 
 def step(theta, state, samples: SelectionSamples, loss: str):

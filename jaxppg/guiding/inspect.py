@@ -5,7 +5,7 @@ import numpy as np
 
 from ..errors import JaxppgError
 from .directions import from_square
-from .sdtree import DTreePool, SDTree, Selection, pdf
+from .sdtree import DTreePool, SDTree, default_payload, pdf
 
 _POOL_FIELDS = DTreePool._fields
 _TREE_FIELDS = tuple(f for f in SDTree._fields if f not in ("sampling", "building", "payload"))
@@ -24,7 +24,7 @@ def save(tree, path):
 
 def load(path, payload_like=None):
     """Read a tree written by :func:`save`; ``payload_like`` gives the payload's pytree
-    structure (default: :class:`~jaxppg.guiding.sdtree.Selection`)."""
+    structure (default: the α learner's, :class:`~jaxppg.guiding.alpha.LeafState`)."""
     with np.load(path) as z:
         fields = {f: jnp.asarray(z[f]) for f in _TREE_FIELDS}
         pools = {name: DTreePool(*(jnp.asarray(z[f"{name}.{f}"]) for f in _POOL_FIELDS))
@@ -32,8 +32,8 @@ def load(path, payload_like=None):
         leaves = [jnp.asarray(z[f"payload.{i}"])
                   for i in range(sum(k.startswith("payload.") for k in z.files))]
     s_cap = fields["s_child"].shape[0]
-    like = Selection(*([None] * 4)) if payload_like is None else payload_like
-    treedef = jax.tree.structure(like, is_leaf=lambda a: a is None)
+    like = default_payload(1) if payload_like is None else payload_like
+    treedef = jax.tree.structure(like)
     if treedef.num_leaves != len(leaves):
         raise JaxppgError(f"{path}: payload has {len(leaves)} arrays, the given structure "
                           f"{treedef.num_leaves}")

@@ -40,14 +40,9 @@ class GuidedRender(NamedTuple):
     tree: sdtree.SDTree    # the SD-tree after the last build
 
 
-def learned_payload(capacity):
-    """The per-leaf payload: θ and its per-leaf Adam state (children inherit it on a split)."""
-    return jnp.zeros((capacity,), jnp.float32), alpha.init_state(capacity)
-
-
 def selection_probabilities(tree, params: GuidingParameters):
     """α per spatial node: sigmoid(θ), or the fixed `bsdfSamplingFraction` when not learned."""
-    theta = tree.payload[0]
+    theta = tree.payload.theta
     if params.bsdf_sampling_fraction_loss == "none":
         return jnp.full(theta.shape, params.bsdf_sampling_fraction, jnp.float32)
     return alpha.selection_probability(theta)
@@ -57,10 +52,9 @@ def _train(tree, data, key, built, params: GuidingParameters):
     tree, rejected = splat.record(tree, data.position, data.direction, data.irradiance,
                                    data.weight, key, params.spatial_filter, params.directional_filter)
     if params.bsdf_sampling_fraction_loss != "none":
-        theta, state = tree.payload
         selection = data.selection._replace(weight=jnp.where(built, data.selection.weight, 0.0))
-        theta, state = alpha.train(theta, state, selection, params.bsdf_sampling_fraction_loss)
-        tree = sdtree.with_payload(tree, (theta, state))
+        theta, state = alpha.train(*tree.payload, selection, params.bsdf_sampling_fraction_loss)
+        tree = sdtree.with_payload(tree, alpha.LeafState(theta, state))
     return tree, rejected
 
 
@@ -113,7 +107,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     width, height = scene.width, scene.height
     m = params.spp_per_pass
     config = tree_config or sdtree.SDTreeConfig()
-    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config, learned_payload(config.spatial_capacity))
+    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
     root = jax.random.key(seed)
     film = film_ops.empty_film(width * height)
 

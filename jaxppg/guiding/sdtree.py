@@ -25,8 +25,8 @@ each level the u-half is chosen with the first number by the column sums and the
 with the second by the sums within the column, and both numbers are rescaled into the choice.
 
 Payload. ``payload`` is any pytree of arrays with leading dimension S (by default
-:class:`Selection`: θ, Adam moments and step count, all zero); a spatial split copies the
-parent's rows into both children.
+:class:`~jaxppg.guiding.alpha.LeafState`: θ = 0 and fresh Adam state); a spatial split
+copies the parent's rows into both children.
 
 Capacities are the arrays' shapes, so every function derives them statically under jit.
 """
@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import JaxppgError
+from . import alpha
 from .directions import INV_FOUR_PI, ONE_MINUS, from_square, to_square
 
 MAX_DIR_DEPTH = 20
@@ -60,14 +61,6 @@ class DTreePool(NamedTuple):
     up: jax.Array      # int32 [D]
     depth: jax.Array   # int32 [D]
     count: jax.Array   # int32 [] nodes in use
-
-
-class Selection(NamedTuple):
-    """Default per-leaf payload: selection parameter θ and its Adam state."""
-    theta: jax.Array    # float32 [S]
-    adam_m: jax.Array   # float32 [S]
-    adam_v: jax.Array   # float32 [S]
-    steps: jax.Array    # int32 [S]
 
 
 class SDTree(NamedTuple):
@@ -99,9 +92,8 @@ def empty_pool(capacity):
 
 
 def default_payload(spatial_capacity):
-    """:class:`Selection` of zeros for ``spatial_capacity`` nodes."""
-    z = jnp.zeros((spatial_capacity,), jnp.float32)
-    return Selection(theta=z, adam_m=z, adam_v=z, steps=jnp.zeros((spatial_capacity,), jnp.int32))
+    """The α learner's state (θ and Adam) for ``spatial_capacity`` nodes."""
+    return alpha.new_leaf_state(spatial_capacity)
 
 
 def new(bbox_min, bbox_max, config=SDTreeConfig(), payload=None):
