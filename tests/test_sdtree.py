@@ -271,6 +271,24 @@ def test_pdf_of_sample_equals_returned_pdf(seed):
     assert np.max(np.abs(back - uv)[:, moved], initial=0.0) < 3e-7
 
 
+def test_sample_or_pdf_mixes_sampling_and_evaluating_lanes():
+    rng = np.random.default_rng(12)
+    c, s, d = random_dtree(rng)
+    tree = install(one_leaf_tree(), [(c, s, d)])
+    n = 20_000
+    leaf = jnp.zeros(n, jnp.int32)
+    u = jax.random.uniform(jax.random.PRNGKey(3), (2, n))
+    given = directions.from_square(jax.random.uniform(jax.random.PRNGKey(4), (2, n)))
+    sampling = jnp.asarray(rng.random(n) < 0.5)
+    w, p = sdtree.sample_or_pdf(tree, leaf, u, given, sampling)
+    w_s, p_s = sdtree.sample(tree, leaf, u)
+    pick = np.asarray(sampling)
+    np.testing.assert_array_equal(np.asarray(w)[:, ~pick], np.asarray(given)[:, ~pick])
+    np.testing.assert_allclose(np.asarray(p)[~pick], np.asarray(sdtree.pdf(tree, leaf, given))[~pick], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(w)[:, pick], np.asarray(w_s)[:, pick], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(p)[pick], np.asarray(p_s)[pick], rtol=1e-6)
+
+
 # ---------------------------------------------------------------- several leaves, lookup
 def test_leaf_lookup_boxes_and_per_leaf_trees():
     tree = sdtree.new(np.array([-1.0, 0.0, 2.0]), np.array([1.0, 1.0, 3.0]), TEST_CONFIG)

@@ -52,12 +52,11 @@ def sample(guide: Guide, mats, mid, leaf, frame, wi, u_select, u_lobe, u_dir, u_
     guided = guided_here(guide, mats, mid)
     a = guide.alpha[leaf]
     bs = bsdf.sample(mats, mid, wi, u_lobe, u_dir)
-    w_guide, _ = sdtree.sample(guide.tree, leaf, u_guide)
     use_guide = guided & (u_select >= a)
-    wo_local = jnp.where(use_guide, vecmath.to_local(w_guide, *frame), bs.wo)
-    direction = jnp.where(use_guide, w_guide, vecmath.to_world(bs.wo, *frame))
+    direction, p_guide = sdtree.sample_or_pdf(guide.tree, leaf, u_guide,
+                                              vecmath.to_world(bs.wo, *frame), use_guide)
+    wo_local = jnp.where(use_guide, vecmath.to_local(direction, *frame), bs.wo)
     f_cos, p_bsdf = bsdf.eval_pdf(mats, mid, wi, wo_local)
-    p_guide = sdtree.pdf(guide.tree, leaf, direction)
     p_final = a * p_bsdf + (1 - a) * p_guide
     ok = p_final > 0
     weight = jnp.where(ok, f_cos / jnp.where(ok, p_final, 1.0), 0.0)

@@ -195,27 +195,58 @@ def quadrant(uv):
     return hi[0].astype(jnp.int32) + 2 * hi[1].astype(jnp.int32), jnp.where(hi, 2.0 * uv - 1.0, 2.0 * uv)
 
 
-def square_pdf(pool, root, uv):
-    """Density on the unit square of the D-trees at ``root [N]`` at ``uv [2, N]``.
+def square_walk(pool, root, x, sampling):
+    """One descent through the D-trees at ``root [N]``, per lane either warping or evaluating.
 
-    The per-quadrant factors 4 s_i / Σ s are formed for the whole pool first (O(D), loop
-    invariant), so that each level of the descent is two gathers."""
-    tot = jnp.sum(pool.sums, axis=1, keepdims=True)
-    factors = jnp.where(pool.sums > 0, 4.0 * pool.sums / jnp.where(tot > 0, tot, 1.0), 0.0)
-    factors, child = factors.reshape(-1), pool.child.reshape(-1)
+    Where ``sampling`` holds, ``x [2, N]`` is a uniform sample warped hierarchically (see the
+    module docstring); elsewhere it is the point ``uv`` whose density is wanted. Either way each
+    level multiplies the density by 4 s_q / Σ s for the quadrant q taken, so sampling a
+    direction and evaluating another share one loop. Returns ``(uv [2, N], p_square [N])``:
+    the warped point (sampling lanes) or ``x`` itself, and the density there."""
+    n = root.shape[0]
+    sums, child = pool.sums.reshape(-1), pool.child.reshape(-1)
 
     def body(s):
-        node, uv, factor, active, _ = s
-        q, uv = quadrant(uv)
-        k = 4 * node + q
-        f = factors[k]
+        node, xi, origin, size, factor, active, _ = s
+        b = 4 * node
+        s0, s1, s2, s3 = sums[b], sums[b + 1], sums[b + 2], sums[b + 3]
+        tot = s0 + s1 + s2 + s3
+        safe_tot = jnp.where(tot > 0, tot, 1.0)
+        left = s0 + s2
+        warp_u, xu = _split(xi[0], left / safe_tot)
+        low = jnp.where(warp_u, s1, s0)
+        col = jnp.where(warp_u, s1 + s3, left)
+        warp_v, xv = _split(xi[1], low / jnp.where(col > 0, col, 1.0))
+        point_q, point_x = quadrant(xi)
+        right_u = jnp.where(sampling, warp_u, (point_q & 1) == 1)
+        up_v = jnp.where(sampling, warp_v, point_q >= 2)
+        si = jnp.where(right_u, jnp.where(up_v, s3, s1), jnp.where(up_v, s2, s0))
+        f = jnp.where(si > 0, 4.0 * si / safe_tot, 0.0)
+        half = 0.5 * size
+        step = jnp.stack([right_u, up_v]).astype(jnp.float32) * half
+        ch = child[b + right_u + 2 * up_v]
         factor = jnp.where(active, factor * f, factor)
-        ch = child[k]
+        origin = jnp.where(active, origin + step, origin)
+        xi = jnp.where(active, jnp.where(sampling, jnp.stack([xu, xv]), point_x), xi)
+        size = jnp.where(active, half, size)
         active = active & (ch >= 0) & (f > 0)
-        return jnp.where(active, ch, node), uv, factor, active, jnp.any(active)
+        return jnp.where(active, ch, node), xi, origin, size, factor, active, jnp.any(active)
 
-    init = (root, uv, jnp.ones(root.shape, jnp.float32), jnp.ones(root.shape, bool), jnp.bool_(True))
-    return jax.lax.while_loop(lambda s: s[4], body, init)[2]
+    init = (root, x, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32),
+            jnp.ones(n, jnp.float32), jnp.ones(n, bool), jnp.bool_(True))
+    _, xi, origin, size, factor, _, _ = jax.lax.while_loop(lambda s: s[6], body, init)
+    top = jnp.nextafter(origin + size, 0.0)
+    return jnp.where(sampling, jnp.minimum(origin + size * xi, top), x), factor
+
+
+def square_pdf(pool, root, uv):
+    """Density on the unit square of the D-trees at ``root [N]`` at ``uv [2, N]``."""
+    return square_walk(pool, root, uv, jnp.zeros(root.shape, bool))[1]
+
+
+def square_sample(pool, root, u):
+    """Hierarchical warp of ``u [2, N]`` through the D-trees at ``root``: ``(uv[2,N], p_square[N])``."""
+    return square_walk(pool, root, u, jnp.ones(root.shape, bool))
 
 
 @jax.jit
@@ -233,46 +264,21 @@ def _split(xi, p):
     return upper, jnp.clip(jnp.where(upper, hi_part, lo_part), 0.0, ONE_MINUS)
 
 
-def square_sample(pool, root, u):
-    """Hierarchical warp of ``u [2, N]`` through the D-trees at ``root``: ``(uv[2,N], p_square[N])``."""
-    n = root.shape[0]
-    sums, child = pool.sums.reshape(-1), pool.child.reshape(-1)
-
-    def body(s):
-        node, xi, origin, size, factor, active, _ = s
-        b = 4 * node
-        s0, s1, s2, s3 = sums[b], sums[b + 1], sums[b + 2], sums[b + 3]
-        tot = s0 + s1 + s2 + s3
-        safe_tot = jnp.where(tot > 0, tot, 1.0)
-        left = s0 + s2
-        right_u, xu = _split(xi[0], left / safe_tot)
-        low = jnp.where(right_u, s1, s0)
-        col = jnp.where(right_u, s1 + s3, left)
-        up_v, xv = _split(xi[1], low / jnp.where(col > 0, col, 1.0))
-        si = jnp.where(right_u, jnp.where(up_v, s3, s1), jnp.where(up_v, s2, s0))
-        f = jnp.where(si > 0, 4.0 * si / safe_tot, 0.0)
-        half = 0.5 * size
-        step = jnp.stack([right_u, up_v]).astype(jnp.float32) * half
-        ch = child[b + right_u + 2 * up_v]
-        factor = jnp.where(active, factor * f, factor)
-        origin = jnp.where(active, origin + step, origin)
-        xi = jnp.where(active, jnp.stack([xu, xv]), xi)
-        size = jnp.where(active, half, size)
-        active = active & (ch >= 0)
-        return jnp.where(active, ch, node), xi, origin, size, factor, active, jnp.any(active)
-
-    init = (root, u, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32),
-            jnp.ones(n, jnp.float32), jnp.ones(n, bool), jnp.bool_(True))
-    _, xi, origin, size, factor, _, _ = jax.lax.while_loop(lambda s: s[6], body, init)
-    top = jnp.nextafter(origin + size, 0.0)
-    return jnp.minimum(origin + size * xi, top), factor
+@jax.jit
+def sample_or_pdf(tree, leaf, u, w, sampling):
+    """Per lane, a direction drawn with ``u [2, N]`` (where ``sampling``) or the given ``w [3, N]``,
+    and the leaf's solid-angle density of it: ``(w [3, N], pdf [N])``, in one descent."""
+    u = jnp.clip(u, 0.0, ONE_MINUS)
+    built = _is_built(tree, leaf)
+    uv, p = square_walk(tree.sampling, tree.samp_root[leaf], jnp.where(sampling, u, to_square(w)),
+                        sampling)
+    uv = jnp.where(built[None, :], uv, u)
+    return (jnp.where(sampling, from_square(uv), w),
+            jnp.where(built, p, 1.0) * INV_FOUR_PI)
 
 
 @jax.jit
 def sample(tree, leaf, u):
     """Directions from the leaves' sampling D-trees: ``u [2, N]`` in [0,1)^2 -> ``(w[3,N], pdf[N])``."""
-    u = jnp.clip(u, 0.0, ONE_MINUS)
-    uv, p = square_sample(tree.sampling, tree.samp_root[leaf], u)
-    built = _is_built(tree, leaf)
-    uv = jnp.where(built[None, :], uv, u)
-    return from_square(uv), jnp.where(built, p, 1.0) * INV_FOUR_PI
+    return sample_or_pdf(tree, leaf, u, jnp.zeros((3,) + leaf.shape, jnp.float32),
+                         jnp.ones(leaf.shape, bool))
