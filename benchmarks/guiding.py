@@ -1,13 +1,14 @@
 """Speed against error: PT, PPG `paper`, each improvement alone, and `improved`.
 
-    python benchmarks/guiding.py [--res 128] [--spp 256 1024 4096] [--ref-spp 65536]
+    python benchmarks/guiding.py [--res 128] [--spp 256 1024 4096] [--ref-spp 16384]
                                  [--scenes cornell-box-small-light:never cornell-box-glass:always cornell-box:always]
 
 relMSE = mean over pixels and channels of (x − ref)² / (ref² + 0.01) against a converged
-reference (Mitsuba 3 `scalar_rgb` at --ref-spp, cached as out/reference-SCENE-RES-SPP.exr).
+reference (Mitsuba 3 at --ref-spp, cached as out/reference-SCENE-RES-SPP.exr).
 For each spp budget every method renders at equal spp; PT also renders for the time the
 `improved` run took (equal time). Prints one table per scene, with guided cost per sample
-relative to PT.
+relative to PT. "relMSE·s vs PT" is the inverse efficiency (MSE ∝ 1/time for unbiased
+estimators): below 1 beats PT at equal time.
 """
 import argparse
 from pathlib import Path
@@ -34,23 +35,30 @@ def rel_mse(image, ref):
     return float(np.mean((image - ref) ** 2 / (ref ** 2 + 0.01)))
 
 
-def reference(scene_path, res, spp):
+def reference(scene_path, res, spp, variant):
+    """Mitsuba 3's image of the scene at ``spp`` (its `path` integrator always uses NEE, which
+    converges to the same image), rendered 1024 spp at a time and cached."""
     cache = ROOT / "out" / f"reference-{scene_path.stem}-{res}-{spp}.exr"
     if cache.exists():
         return io.read_exr(cache)
     import mitsuba as mi
-    mi.set_variant("scalar_rgb")
-    image = np.asarray(mi.render(mi.load_file(str(scene_path), res=str(res)), spp=spp), np.float32)
+    mi.set_variant(variant)
+    scene = mi.load_file(str(scene_path), res=str(res))
+    chunk = min(spp, 1024)
+    image = sum(np.asarray(mi.render(scene, spp=chunk, seed=i), np.float64)
+                for i in range(spp // chunk)) / (spp // chunk)
     cache.parent.mkdir(exist_ok=True)
-    io.write_exr(cache, image)
-    return image
+    io.write_exr(cache, image.astype(np.float32))
+    return image.astype(np.float32)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--spp", type=int, nargs="+", default=[256, 1024, 4096])
-    ap.add_argument("--ref-spp", type=int, default=65536)
+    ap.add_argument("--ref-spp", type=int, default=16384)
+    ap.add_argument("--ref-variant", default="scalar_rgb",
+                    help="Mitsuba variant of the reference (llvm_ad_rgb is faster where it runs)")
     ap.add_argument("--scenes", nargs="+",
                     default=["cornell-box-small-light:never", "cornell-box-glass:always", "cornell-box:always"])
     args = ap.parse_args()
@@ -58,19 +66,22 @@ def main():
         name, nee = item.split(":")
         path = ROOT / "scenes" / f"{name}.xml"
         scene = jaxppg.load_scene(path, res=str(args.res))
-        ref = reference(path, args.res, args.ref_spp)
+        ref = reference(path, args.res, args.ref_spp, args.ref_variant)
         print(f"\n{name} ({args.res}x{args.res}, nee {nee}, reference {args.ref_spp} spp)")
-        print(f"{'spp':>6} {'method':<22}{'relMSE':>12}{'seconds':>10}{'vs PT':>8}")
+        print(f"{'spp':>6} {'method':<22}{'relMSE':>12}{'seconds':>10}{'vs PT':>8}{'relMSE·s vs PT':>17}")
         for spp in args.spp:
             pt_image, pt_stats, _ = render_path(scene, spp=spp, nee="always" if nee == "always" else "never")
             pt = rel_mse(pt_image, ref)
-            print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}")
+            pt_cost = pt * pt_stats["render_seconds"]
+            print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}{1.0:>17.2f}")
             runs = [(label, parameters.resolve("paper", over)) for label, over in METHODS.items()]
             runs.append(("improved", parameters.resolve("improved")))
             for label, params in runs:
                 result = render_ppg(scene, params, spp=spp, nee=nee)
                 err = rel_mse(result.image, ref)
-                print(f"{spp:>6} {label:<22}{err:>12.4g}{result.stats['render_seconds']:>10.2f}{err / pt:>8.2f}")
+                cost = err * result.stats["render_seconds"]
+                print(f"{spp:>6} {label:<22}{err:>12.4g}{result.stats['render_seconds']:>10.2f}{err / pt:>8.2f}"
+                      f"{cost / pt_cost:>17.2f}")
             seconds = result.stats["render_seconds"]
             pt_image, pt_stats, _ = render_path(scene, seconds=seconds, nee="always" if nee == "always" else "never")
             pt_t = rel_mse(pt_image, ref)

@@ -28,6 +28,9 @@ node (splatting into it if it is an overlapped leaf) or climbs one level. The lo
 the largest step count in the batch, each step O(N) work; a footprint overlaps at most the
 nodes of its tree, so the walk always ends. A spatial step that reaches a leaf runs the
 directional filter for the whole batch (masked), so ``box``/``box`` costs about the product.
+Weight is recorded for every record in one pass; energy only for the records that carry some,
+packed first and walked ``CHUNK`` at a time (the chunks without any are skipped), so records
+of paths that found no light cost one leaf lookup, and a long walk holds up only its chunk.
 
 Records with a non-finite position, direction, value, weight or energy, a negative value or a
 negative weight change nothing and are counted as rejected. A weight of exactly 0 marks an
