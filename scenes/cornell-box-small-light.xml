@@ -4,9 +4,11 @@
     <default name="spp" value="64"/>
     <default name="res" value="256"/>
     <default name="max_depth" value="8"/>
+    <default name="hide_emitters" value="false"/>
 
     <integrator type="path">
         <integer name="max_depth" value="$max_depth"/>
+        <boolean name="hide_emitters" value="$hide_emitters"/>
     </integrator>
 
     <sensor type="perspective">

@@ -1,6 +1,13 @@
 """Reference renders of the same XML files by Mitsuba 3 (``scalar_rgb``), the independent check."""
 import numpy as np
 
+# Scene parameters of the agreement tests: the small light seen directly covers part of one
+# pixel at 32², a Bernoulli sample of radiance 500 whose noise alone puts the image mean's
+# standard error near 2 % at 1024 spp; camera rays are neither guided nor light-sampled, so
+# both renderers hide directly seen emitters there (that changes no path vertex, so the
+# α tests that load scenes the same way are unaffected).
+AGREEMENT_DEFAULTS = {"cornell-box-small-light": {"hide_emitters": "true"}}
+
 
 def mitsuba_render(path, spp, chunks=8, **defaults):
     """Mean image and the variance of each pixel's mean, from ``chunks`` independent renders.

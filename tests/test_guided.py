@@ -7,7 +7,7 @@ from estimates import block_means, bonferroni_z, z_scores
 from jaxppg.errors import JaxppgError
 from jaxppg.guiding import parameters, schedule
 from jaxppg.guiding.integrator import render_ppg
-from mitsuba_reference import mitsuba_render
+from mitsuba_reference import AGREEMENT_DEFAULTS, mitsuba_render
 
 SCENES = jaxppg.api.BUNDLED_SCENES
 
@@ -48,35 +48,56 @@ def test_presets_and_reference_names():
 
 
 def guided(name, spp, nee="never", preset="improved", res=32, seed=0, **overrides):
-    scene = jaxppg.load_scene(SCENES / f"{name}.xml", res=str(res))
+    scene = jaxppg.load_scene(SCENES / f"{name}.xml", res=str(res), **AGREEMENT_DEFAULTS.get(name, {}))
     return render_ppg(scene, parameters.resolve(preset, overrides), spp=spp, nee=nee, seed=seed)
 
 
-def assert_matches_mitsuba(result, name, spp_ref, res=32):
-    ref, var_ref = mitsuba_render(SCENES / f"{name}.xml", spp_ref, res=res)
+def assert_matches_mitsuba(result, name, spp_ref, res=32, detectable=0.02):
+    """Blocks and image mean agree with Mitsuba 3 within bounds from both renders' variance,
+    with enough samples that an image-mean error of ``detectable`` is 5 standard errors."""
+    ref, var_ref = mitsuba_render(SCENES / f"{name}.xml", spp_ref, res=res,
+                                  **AGREEMENT_DEFAULTS.get(name, {}))
     assert np.all(np.isfinite(result.image))
     a, va = block_means(result.image, result.variance, 8)
     b, vb = block_means(ref, var_ref, 8)
     z = z_scores(a, va, b, vb)
     assert np.max(np.abs(z)) < bonferroni_z(z.size), np.round(z, 1)
     se = np.sqrt(result.variance.sum() + var_ref.sum()) / ref.size
+    assert se < detectable / 5 * ref.mean(), \
+        f"too few samples to see a {detectable:.0%} error: se {se / ref.mean():.4f}"
     z_mean = (result.image.mean() - ref.mean()) / se
     assert abs(z_mean) < 4.5, (result.image.mean(), ref.mean(), se)
-    assert abs(result.image.mean() / ref.mean() - 1) < 0.02
 
 
 @pytest.mark.parametrize("preset,nee", [("improved", "never"), ("paper", "always")])
 def test_guided_cornell_box_matches_mitsuba(preset, nee):
     result = guided("cornell-box", 256, nee=nee, preset=preset)
     assert sum(it["spp"] for it in result.stats["iterations"]) == 256
-    assert_matches_mitsuba(result, "cornell-box", 1024)
+    assert_matches_mitsuba(result, "cornell-box", 1024, detectable=0.05)
+
+
+# Every bundled scene with each preset and NEE mode, except NEE off on the small light: at 32²
+# the guide cannot resolve a light of 0.0016 sr, so those renders are path tracing without NEE
+# (kickstart: after 128 spp), which needs ~65536 spp before its heavy-tailed error is testable
+# (tests/test_render_vs_mitsuba.py). The fast tests above cover the Cornell box's other modes.
+MODES = (("improved", "never"), ("improved", "kickstart"), ("improved", "always"), ("paper", "always"))
+SLOW_AGREEMENT = ([("cornell-box", "improved", "kickstart"), ("cornell-box", "improved", "always"),
+                   ("cornell-box-small-light", "improved", "always"),
+                   ("cornell-box-small-light", "paper", "always")]
+                  + [(name, preset, nee) for name in ("cornell-box-glass", "cornell-box-metal", "material-spheres")
+                     for preset, nee in MODES])
+
+
+# light reaching the floor only through glass: at 1024 spp the image mean's standard error is
+# 0.65–0.8 % (measured), too coarse to see a 2 % error
+SLOW_SPP = {"cornell-box-glass": 4096}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["cornell-box-small-light", "cornell-box-glass", "cornell-box-metal", "material-spheres"])
-@pytest.mark.parametrize("preset,nee", [("improved", "never"), ("improved", "kickstart"), ("paper", "always")])
+@pytest.mark.parametrize("name,preset,nee", SLOW_AGREEMENT)
 def test_guided_bundled_scenes_match_mitsuba(name, preset, nee):
-    assert_matches_mitsuba(guided(name, 1024, nee=nee, preset=preset), name, 4096)
+    spp = SLOW_SPP.get(name, 1024)
+    assert_matches_mitsuba(guided(name, spp, nee=nee, preset=preset), name, 4 * spp)
 
 
 def mean_learned_alpha(result):

@@ -11,7 +11,7 @@ import pytest
 
 import jaxppg
 from estimates import block_means, bonferroni_z, render_with_variance, z_scores
-from mitsuba_reference import mitsuba_render
+from mitsuba_reference import AGREEMENT_DEFAULTS, mitsuba_render
 
 SCENES = jaxppg.api.BUNDLED_SCENES
 RES = 32
@@ -51,6 +51,7 @@ def assert_agrees(ours, var_ours, ref, var_ref):
 def test_bundled_scene_matches_mitsuba(name, nee):
     spp = CASES[name, nee][0]
     path = SCENES / f"{name}.xml"
-    ours, var_ours, _ = render_with_variance(jaxppg.load_scene(path, res=str(RES)), spp, nee=nee)
-    ref, var_ref = mitsuba_render(path, spp, res=RES)
+    defaults = AGREEMENT_DEFAULTS.get(name, {})
+    ours, var_ours, _ = render_with_variance(jaxppg.load_scene(path, res=str(RES), **defaults), spp, nee=nee)
+    ref, var_ref = mitsuba_render(path, spp, res=RES, **defaults)
     assert_agrees(ours, var_ours, ref, var_ref)
