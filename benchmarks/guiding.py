@@ -6,7 +6,7 @@
 relMSE = mean over pixels and channels of (x − ref)² / (ref² + 0.01) against a converged
 reference (Mitsuba 3 at --ref-spp, cached as out/reference-SCENE-RES-SPP.exr).
 For each spp budget every method renders at equal spp; PT also renders for the time the
-`improved` run took (equal time). Prints one table per scene, with guided cost per sample
+last method (`improved` by default) took (equal time). Prints one table per scene, with guided cost per sample
 relative to PT. "relMSE·s vs PT" is the inverse efficiency (MSE ∝ 1/time for unbiased
 estimators): below 1 beats PT at equal time.
 """
@@ -59,6 +59,8 @@ def main():
     ap.add_argument("--ref-spp", type=int, default=16384)
     ap.add_argument("--ref-variant", default="scalar_rgb",
                     help="Mitsuba variant of the reference (llvm_ad_rgb is faster where it runs)")
+    ap.add_argument("--methods", nargs="+", default=[*METHODS, "improved"],
+                    help="guided methods to run (PT always runs)")
     ap.add_argument("--scenes", nargs="+",
                     default=["cornell-box-small-light:never", "cornell-box-glass:always", "cornell-box:always"])
     args = ap.parse_args()
@@ -76,6 +78,7 @@ def main():
             print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}{1.0:>17.2f}")
             runs = [(label, parameters.resolve("paper", over)) for label, over in METHODS.items()]
             runs.append(("improved", parameters.resolve("improved")))
+            runs = [(label, params) for label, params in runs if label in args.methods]
             for label, params in runs:
                 result = render_ppg(scene, params, spp=spp, nee=nee)
                 err = rel_mse(result.image, ref)
@@ -86,7 +89,7 @@ def main():
             pt_image, pt_stats, _ = render_path(scene, seconds=seconds, nee="always" if nee == "always" else "never")
             pt_t = rel_mse(pt_image, ref)
             print(f"{spp:>6} {'pt, equal time':<22}{pt_t:>12.4g}{pt_stats['render_seconds']:>10.2f}"
-                  f"   improved/pt at equal time {err / pt_t:.2f}; cost per sample "
+                  f"   {label}/pt at equal time {err / pt_t:.2f}; cost per sample "
                   f"{seconds / spp / (pt_stats['render_seconds'] / pt_stats['spp']):.2f}x PT")
 
 

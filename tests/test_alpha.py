@@ -200,3 +200,10 @@ def test_train_steps_each_leaf_once_per_usable_record():
     np.testing.assert_array_equal(np.asarray(state[0].count), [3, 0, 3, 2])
     # the guide explains these records better (p_guide > p_bsdf), so α falls; leaf 1 is untouched
     assert float(theta[1]) == 0.0 and float(theta[0]) < 0 and float(theta[3]) < 0
+
+
+@pytest.mark.parametrize("n,num_keys", [(56_377, 4096), (8192, 1 << 20)])   # packed sort, fallback
+def test_records_are_ordered_by_leaf_stably(n, num_keys):
+    key = np.random.default_rng(1).integers(0, min(num_keys, 300), n).astype(np.int32)
+    order = np.asarray(alpha._stable_order(jnp.asarray(key), num_keys))
+    np.testing.assert_array_equal(order, np.argsort(key, kind="stable"))

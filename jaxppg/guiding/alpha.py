@@ -127,6 +127,17 @@ def step(theta, state, samples: SelectionSamples, loss: str):
     return jnp.where(trained, new_theta, theta), jax.tree.map(keep, new_state, state), trained
 
 
+def _stable_order(key, num_keys: int):
+    """``argsort(key)``, stable, for keys in [0, num_keys): as one sort of uint32 words
+    (key << b) | index where both fit in 32 bits (6x faster on CPU than a two-array sort)."""
+    n = key.shape[0]
+    index_bits = max(1, (n - 1).bit_length())
+    if (num_keys - 1).bit_length() + index_bits > 32:
+        return jnp.argsort(key, stable=True)
+    packed = (key.astype(jnp.uint32) << index_bits) | jnp.arange(n, dtype=jnp.uint32)
+    return (jnp.sort(packed) & jnp.uint32((1 << index_bits) - 1)).astype(jnp.int32)
+
+
 def train(theta, state, samples: SelectionSamples, loss: str):
     """Train on a pass's records at the reference's cadence: one Adam step per record.
 
@@ -140,7 +151,7 @@ def train(theta, state, samples: SelectionSamples, loss: str):
     num_leaves = theta.shape[0]
     ok = usable(samples)
     key = jnp.where(ok, samples.leaf, num_leaves)           # unusable records sort last
-    order = jnp.argsort(key)
+    order = _stable_order(key, num_leaves + 1)
     sorted_samples = jax.tree.map(lambda a: a[order], samples)
     counts = jax.ops.segment_sum(ok.astype(jnp.int32), samples.leaf, num_segments=num_leaves)
     starts = jnp.cumsum(counts) - counts
