@@ -1,14 +1,14 @@
 """Speed against error: PT, PPG `paper`, each improvement alone, and `improved`.
 
-    python benchmarks/guiding.py [--res 128] [--spp 256 1024 4096] [--ref-spp 16384]
+    python benchmarks/guiding.py [--res 128] [--spp 256 1024 4096] [--ref-spp 16384] [--methods ...]
                                  [--scenes cornell-box-small-light:never cornell-box-glass:always cornell-box:always]
 
 relMSE = mean over pixels and channels of (x − ref)² / (ref² + 0.01) against a converged
 reference (Mitsuba 3 at --ref-spp, cached as out/reference-SCENE-RES-SPP.exr).
-For each spp budget every method renders at equal spp; PT also renders for the time the
-last method (`improved` by default) took (equal time). Prints one table per scene, with guided cost per sample
-relative to PT. "relMSE·s vs PT" is the inverse efficiency (MSE ∝ 1/time for unbiased
-estimators): below 1 beats PT at equal time.
+For each spp budget every method (--methods, default all) renders at equal spp; PT also
+renders for the time the last method (`improved` by default) took (equal time). Prints one
+table per scene, with guided cost per sample relative to PT. "relMSE·s vs PT" is the inverse
+efficiency (MSE ∝ 1/time for unbiased estimators): below 1 beats PT at equal time.
 """
 import argparse
 from pathlib import Path
