@@ -60,7 +60,7 @@ def main():
     ap.add_argument("--ref-variant", default="scalar_rgb",
                     help="Mitsuba variant of the reference (llvm_ad_rgb is faster where it runs)")
     ap.add_argument("--methods", nargs="+", default=[*METHODS, "improved"],
-                    help="guided methods to run (PT always runs)")
+                    choices=[*METHODS, "improved"], help="guided methods to run (PT always runs)")
     ap.add_argument("--scenes", nargs="+",
                     default=["cornell-box-small-light:never", "cornell-box-glass:always", "cornell-box:always"])
     args = ap.parse_args()
