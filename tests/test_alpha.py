@@ -202,6 +202,22 @@ def test_train_steps_each_leaf_once_per_usable_record():
     assert float(theta[1]) == 0.0 and float(theta[0]) < 0 and float(theta[3]) < 0
 
 
+def test_train_equals_one_step_per_record_in_record_order():
+    rng = np.random.default_rng(7)
+    leaf = np.array([0, 2, 2, 0, 2, 3, 3, 0, 2, 3, 0])
+    n = leaf.size
+    s = samples(leaf, rng.uniform(0.5, 2, n), rng.uniform(0, 3, n), rng.uniform(0.1, 2, n),
+                rng.uniform(0, 2, n), rng.uniform(0, 2, n))
+    theta, state = alpha.train(jnp.zeros(4), alpha.init_state(4), s, "kl")
+    ref_theta, ref_state = jnp.zeros(4), alpha.init_state(4)
+    for i in range(n):
+        one = jax.tree.map(lambda a: a[i:i + 1], s)
+        ref_theta, ref_state, _ = alpha.step(ref_theta, ref_state, one, "kl")
+    np.testing.assert_allclose(np.asarray(theta), np.asarray(ref_theta), rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(state[0].count), np.asarray(ref_state[0].count))
+    assert float(theta[1]) == 0.0 and np.all(np.asarray(theta)[[0, 2, 3]] != 0.0)
+
+
 @pytest.mark.parametrize("n,num_keys", [(56_377, 4096), (8192, 1 << 20)])   # packed sort, fallback
 def test_records_are_ordered_by_leaf_stably(n, num_keys):
     key = np.random.default_rng(1).integers(0, min(num_keys, 300), n).astype(np.int32)

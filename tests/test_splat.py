@@ -7,7 +7,7 @@ import pytest
 from scipy import stats as sps
 
 from jaxppg.guiding import directions, sdtree, splat
-from jaxppg.guiding.refine import build, refine
+from jaxppg.guiding.refine import build, push_down, refine
 from test_sdtree import TEST_CONFIG, host_cell, install, random_dtree
 
 
@@ -124,11 +124,16 @@ def _border_heavy(rng, n, dim):
     return np.minimum(p, 0.9999)
 
 
+def leaf_energy(tree):
+    """Energy per leaf quadrant of the building trees (inner quadrants' sums pushed down)."""
+    return np.asarray(push_down(tree.building).sums, np.float64)
+
+
 def _mean_stochastic(tree, x, w, n, sf, df, m):
     acc_s, acc_w = 0.0, 0.0
     for seed in range(m):
         out, _ = rec(tree, x, w, np.ones(n), np.ones(n), sf, df, seed=seed)
-        acc_s = acc_s + np.asarray(out.building.sums, np.float64)
+        acc_s = acc_s + leaf_energy(out)
         acc_w = acc_w + np.asarray(out.build_weight, np.float64)
     return acc_s, acc_w
 
@@ -159,7 +164,9 @@ def test_directional_stochastic_equals_box_in_expectation():
     w = dirs_at(_border_heavy(rng, n, 2))
     x = np.full((3, n), 0.5)
     box, _ = rec(tree, x, w, np.ones(n), np.ones(n), df="box")
-    box = np.asarray(box.building.sums, np.float64)
+    # some footprints wholly cover inner quadrants, whose sums hold the energy for their subtrees
+    assert np.any(np.asarray(box.building.sums)[np.asarray(box.building.child) >= 0] > 0)
+    box = leaf_energy(box)
     stoch, _ = _mean_stochastic(tree, x, w, n, "nearest", "stochastic", m)
     assert np.all(_within_bound(stoch, m, box))
     near, _ = _mean_stochastic(tree, x, w, n, "nearest", "nearest", 1)   # the bound has power
@@ -173,7 +180,7 @@ def test_spatial_stochastic_equals_box_in_expectation_both_domains():
     x = _border_heavy(rng, n, 3)
     w = dirs_at(_border_heavy(rng, n, 2))
     box, _ = rec(tree, x, w, np.ones(n), np.ones(n), "box", "box")
-    box_s = np.asarray(box.building.sums, np.float64)
+    box_s = leaf_energy(box)
     box_w = np.asarray(box.build_weight, np.float64)
     stoch_s, stoch_w = _mean_stochastic(tree, x, w, n, "stochastic", "stochastic", m)
     assert np.all(_within_bound(stoch_w, m, box_w))

@@ -118,13 +118,26 @@ def step(theta, state, samples: SelectionSamples, loss: str):
 
     Returns ``(theta, state, trained[L] bool)``; θ is clamped to [−20, 20].
     """
-    grad = jax.grad(objective)(theta, samples, loss)
+    trained = leaf_weights(samples, theta.shape[0]) > 0
+    return (*_adam_step(theta, state, jax.grad(objective)(theta, samples, loss), trained), trained)
+
+
+def _adam_step(theta, state, grad, trained):
+    """Adam on the leaves where ``trained``; θ clamped, the other leaves keep θ and moments."""
     grad = jnp.clip(jnp.where(jnp.isfinite(grad), grad, 0.0), -MAX_GRADIENT, MAX_GRADIENT)
     updates, new_state = jax.vmap(optimizer().update)(grad, state)
-    trained = leaf_weights(samples, theta.shape[0]) > 0
     new_theta = jnp.clip(theta + updates, -THETA_LIMIT, THETA_LIMIT)
     keep = lambda new, old: jnp.where(trained.reshape(trained.shape + (1,) * (new.ndim - 1)), new, old)
-    return jnp.where(trained, new_theta, theta), jax.tree.map(keep, new_state, state), trained
+    return jnp.where(trained, new_theta, theta), jax.tree.map(keep, new_state, state)
+
+
+def _step_per_leaf(theta, state, samples: SelectionSamples, loss: str):
+    """`step` for a batch whose row l, if usable, is a record of leaf l: the objective is
+    then elementwise, J_l(θ_l) + ½·0.01·θ_l² where row l is usable (no segment sums)."""
+    trained = usable(samples)
+    per_leaf = lambda th: jnp.sum(jnp.where(
+        trained, sample_objective(th, samples, loss) + 0.5 * L2_WEIGHT * th * th, 0.0))
+    return _adam_step(theta, state, jax.grad(per_leaf)(theta), trained)
 
 
 def _stable_order(key, num_keys: int):
@@ -161,7 +174,6 @@ def train(theta, state, samples: SelectionSamples, loss: str):
         index = jnp.minimum(starts + j, samples.leaf.shape[0] - 1)
         batch = jax.tree.map(lambda a: a[index], sorted_samples)
         batch = batch._replace(weight=jnp.where(j < counts, batch.weight, 0.0))
-        theta, state, _ = step(theta, state, batch, loss)
-        return theta, state
+        return _step_per_leaf(theta, state, batch, loss)
 
     return jax.lax.fori_loop(0, jnp.max(counts), one, (theta, state))

@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import JaxppgError
 from ..render import film as film_ops
 from ..render.camera import generate_rays
-from ..render.driver import path_settings, run_stats, sample_budget
+from ..render.driver import MAX_PATHS_PER_LAUNCH, path_settings, run_stats, sample_budget
 from ..render.path import PathSettings, trace
 from ..render.progress import Progress
 from . import alpha, combine, refine, schedule, sdtree, splat
@@ -58,28 +58,90 @@ def _train(tree, data, key, built, params: GuidingParameters):
     return tree, rejected
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def guided_pass(arrays, settings: PathSettings, params: GuidingParameters, width, height,
-                tree, film, key, built, nee_on, train, record_weight):
-    """One pass: sppPerPass paths per pixel, traced with the guide, then (if ``train``)
-    recorded into the building trees and used to train α. Returns the new tree and film and
-    ``(rays, rejected records, Σα, number of guided vertices)``."""
-    m = params.spp_per_pass
+def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, width, height, spp,
+                  tree, key, built, nee_on, live=None):
+    """``spp`` guided samples per pixel (the first ``live`` paths of them when given):
+    ``(radiance [3, spp·P], Tally, records)``."""
     num_pixels = width * height
-    pixel = jnp.arange(m * num_pixels, dtype=jnp.int32) % num_pixels
-    k_jitter, k_trace, k_splat = jax.random.split(key, 3)
+    pixel = jnp.arange(spp * num_pixels, dtype=jnp.int32) % num_pixels
+    k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      jax.random.uniform(k_jitter, (2, m * num_pixels)))
-    a = selection_probabilities(tree, params)
-    guide = Guide(tree=tree, alpha=a, built=built, nee_on=nee_on)
-    radiance, rays, rec = trace(arrays, settings, k_trace, origin, direction, guide)
-    film = film_ops.accumulate(film, radiance)
-    smooth = rec.valid & ~rec.delta
-    alpha_sum = jnp.sum(jnp.where(smooth, a[rec.leaf], 0.0))
-    data = training_data(rec, record_weight)
-    tree, rejected = jax.lax.cond(train, lambda t: _train(t, data, k_splat, built, params),
-                                  lambda t: (t, jnp.int32(0)), tree)
-    return tree, film, (rays, rejected, alpha_sum, jnp.sum(smooth))
+                                      jax.random.uniform(k_jitter, (2, spp * num_pixels)))
+    guide = Guide(tree=tree, alpha=selection_probabilities(tree, params), built=built, nee_on=nee_on)
+    return trace(arrays, settings, k_trace, origin, direction, guide, live)
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4))
+def learning_pass(arrays, settings: PathSettings, params: GuidingParameters, width, height,
+                  tree, film, key, built, nee_on, record_weight):
+    """One pass of a learning iteration: sppPerPass paths per pixel traced with the guide,
+    recorded into the building trees, and used to train α. Returns the new tree and film,
+    the pass's `Tally` and the number of records rejected."""
+    k_trace, k_splat = jax.random.split(key)
+    radiance, tally, rec = _trace_guided(arrays, settings, params, width, height,
+                                         params.spp_per_pass, tree, k_trace, built, nee_on)
+    tree, rejected = _train(tree, training_data(rec, record_weight), k_splat, built, params)
+    return tree, film_ops.accumulate(film, radiance), tally, rejected
+
+
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+def final_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
+                 tree, film, key, count, built, nee_on):
+    """The first ``count`` (≤ ``passes``, traced) passes of a batch of the final iteration,
+    traced as one compacted wavefront without vertex records. Returns the film and `Tally`."""
+    m = params.spp_per_pass
+    radiance, tally, _ = _trace_guided(arrays, settings._replace(record_vertices=0), params, width,
+                                       height, passes * m, tree, key, built, nee_on,
+                                       live=count * m * width * height)
+    return film_ops.accumulate(film, radiance, count * m), tally
+
+
+def final_batch(num_pixels, spp_per_pass, final_passes_planned=None):
+    """Passes traced per call in the final iteration: as many as fit `MAX_PATHS_PER_LAUNCH`
+    paths, and no more than the plan's final iteration has."""
+    cap = max(1, MAX_PATHS_PER_LAUNCH // (num_pixels * spp_per_pass))
+    return cap if final_passes_planned is None else max(1, min(cap, final_passes_planned))
+
+
+class _Compiled:
+    """The two compiled pass functions of a render, compiled when first needed; the seconds
+    spent compiling are kept apart from render time."""
+
+    def __init__(self, scene, settings, params, tree, film, root, final_size):
+        self.static = (settings, params, scene.width, scene.height)
+        self.example = (scene.arrays, tree, film, root)
+        self.final_size = final_size
+        self.seconds = 0.0
+        self._learning = self._final = None
+
+    def _compile(self, fn, *args):
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        self.seconds += time.perf_counter() - t0
+        return compiled
+
+    def refinement(self, params: GuidingParameters):
+        """Compile refine and build (jitted, cached by JAX) on a refinement of the empty tree."""
+        t0 = time.perf_counter()
+        tree = self.example[1]
+        refined, _ = refine.refine(tree, 0, params.spp_per_pass, params.s_tree_threshold,
+                                   params.d_tree_threshold)
+        jax.block_until_ready(refine.build(refined))
+        self.seconds += time.perf_counter() - t0
+
+    def learning(self):
+        if self._learning is None:
+            arrays, tree, film, root = self.example
+            self._learning = self._compile(learning_pass, arrays, *self.static, tree, film, root,
+                                           jnp.asarray(False), jnp.asarray(False), jnp.float32(1.0))
+        return self._learning
+
+    def final(self):
+        if self._final is None:
+            arrays, tree, film, root = self.example
+            self._final = self._compile(final_passes, arrays, *self.static, self.final_size, tree,
+                                        film, root, jnp.int32(1), jnp.asarray(False), jnp.asarray(False))
+        return self._final
 
 
 def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
@@ -111,51 +173,56 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     root = jax.random.key(seed)
     film = film_ops.empty_film(width * height)
 
-    t0 = time.perf_counter()
-    flags = (jnp.asarray(False), jnp.asarray(nee != "never"), jnp.asarray(True), jnp.float32(1.0))
-    compiled = guided_pass.lower(scene.arrays, settings, params, width, height, tree, film, root,
-                                 *flags).compile()
-    compile_seconds = time.perf_counter() - t0
-
     plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
     total_passes = None if plan is None else sum(plan)
+    compiled = _Compiled(scene, settings, params, tree, film, root,
+                         final_batch(width * height, m, None if plan is None else plan[-1]))
+    compiled.refinement(params)
+    if plan is None or len(plan) > 1:
+        compiled.learning()
     bar = progress if progress is not None else Progress(None if plan is None else total_passes * m, seconds)
     images, image_variances, spps, variances, iterations = [], [], [], [], []
     done_passes, rays, rejected, k = 0, 0, 0, 0
-    t_start = time.perf_counter()
+    t_start, compiled_before = time.perf_counter(), compiled.seconds
+    elapsed = lambda: time.perf_counter() - t_start - (compiled.seconds - compiled_before)
     while True:
         if plan is not None:
             passes, final = plan[k], k == len(plan) - 1
         else:
             # time budget: the final iteration is the one after which a twice-as-long one
             # would not fit; it renders until the time is spent
-            elapsed = time.perf_counter() - t_start
             passes = 2 ** k
-            final = done_passes > 0 and seconds - elapsed < 3 * passes * elapsed / done_passes
+            final = done_passes > 0 and seconds - elapsed() < 3 * passes * elapsed() / done_passes
         t_iter = time.perf_counter()
+        compile_before = compiled.seconds
         tree, refine_stats = refine.refine(tree, k, m, params.s_tree_threshold, params.d_tree_threshold)
         built = jnp.asarray(k > 0)
         film = film_ops.empty_film(width * height)
-        alpha_sum, alpha_count, p = 0.0, 0, 0
+        tallies, p = [], 0
 
         def more():
             if final and plan is None:
-                return p == 0 or time.perf_counter() - t_start < seconds
+                return p == 0 or elapsed() < seconds
             return p < passes
 
         while more():
             nee_on = nee == "always" or (nee == "kickstart" and (done_passes + 1) * m <= KICKSTART_SPP)
-            record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
             key = jax.random.fold_in(root, done_passes)
-            tree, film, (r, rej, a_sum, a_count) = compiled(
-                scene.arrays, tree, film, key, built, jnp.asarray(nee_on), jnp.asarray(not final),
-                jnp.float32(record_weight))
-            rays += int(r)
-            rejected += int(rej)
-            alpha_sum += float(a_sum)
-            alpha_count += int(a_count)
-            p += 1
-            done_passes += 1
+            if final:
+                step = compiled.final_size if plan is None else min(compiled.final_size, passes - p)
+                film, tally = compiled.final()(scene.arrays, tree, film, key, jnp.int32(step),
+                                               built, jnp.asarray(nee_on))
+                if plan is None or bar.enabled:
+                    film.samples.block_until_ready()   # the time check needs the work done
+            else:
+                step = 1
+                record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
+                tree, film, tally, rej = compiled.learning()(
+                    scene.arrays, tree, film, key, built, jnp.asarray(nee_on), jnp.float32(record_weight))
+                rejected += int(rej)
+            tallies.append(tally)
+            p += step
+            done_passes += step
             bar.update(done_passes * m)
         if not final:
             tree = refine.build(tree)
@@ -164,7 +231,11 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         spps.append(int(film.samples))
         variances.append(float(combine.iteration_variance(film)))
         leaves, nodes = _tree_size(tree)
-        iterations.append({"spp": spps[-1], "seconds": time.perf_counter() - t_iter,
+        rays += sum(int(t.rays) for t in tallies)
+        alpha_count = sum(int(t.vertices) for t in tallies)
+        alpha_sum = sum(float(t.alpha_sum) for t in tallies)
+        iter_seconds = time.perf_counter() - t_iter - (compiled.seconds - compile_before)
+        iterations.append({"spp": spps[-1], "seconds": iter_seconds,
                            "variance": variances[-1] if np.isfinite(variances[-1]) else None,
                            "mean_bsdf_fraction": alpha_sum / alpha_count if alpha_count else None,
                            "stree_leaves": leaves, "dtree_nodes": nodes,
@@ -180,11 +251,11 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     image, variance, weights = combine.combine(jnp.stack(images), jnp.stack(image_variances),
                                                jnp.asarray(spps), jnp.asarray(variances),
                                                params.sample_combination)
-    render_seconds = time.perf_counter() - t_start
+    render_seconds = elapsed()
     bar.close()
     for it, w in zip(iterations, np.asarray(weights)):
         it["weight"] = float(w)
-    stats = run_stats(scene, "ppg", settings, done_passes * m, compile_seconds, render_seconds,
+    stats = run_stats(scene, "ppg", settings, done_passes * m, compiled.seconds, render_seconds,
                       nee, seed, rays)
     stats.update(rejected_records=rejected, iterations=iterations,
                  parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})

@@ -120,59 +120,97 @@ def split_leaves(tree, thr):
     return tree, splits, overflow
 
 
+REBUILD_CHUNK = 1 << 12   # nodes of one level handled per step of `rebuild_dtrees`
+
+
 def rebuild_dtrees(tree, rho):
-    """Building D-trees from the sampling ones by the energy-fraction rule: ``(tree, dropped)``."""
+    """Building D-trees from the sampling ones by the energy-fraction rule: ``(tree, dropped)``.
+
+    New nodes are numbered level by level, so a level's nodes are one index range
+    ``[lo, hi)``; each level is handled in steps of `REBUILD_CHUNK` of its nodes, and the
+    cost follows the nodes in use, not the capacity."""
     samp = tree.sampling
     d_cap = samp.child.shape[0]
+    chunk = min(REBUILD_CHUNK, d_cap)
     leaf = is_leaf(tree)
     rank = (jnp.cumsum(leaf) - 1).astype(jnp.int32)
     build_root = jnp.where(leaf, rank, 0)
     r = jnp.where(leaf, rank, d_cap)
     src_sums = samp.sums[tree.samp_root]
-    ref = jnp.full((d_cap,), -1, jnp.int32).at[r].set(tree.samp_root, mode="drop")
-    ref_sums = jnp.zeros((d_cap, 4), jnp.float32).at[r].set(src_sums, mode="drop")
-    total = jnp.zeros((d_cap,), jnp.float32).at[r].set(jnp.sum(src_sums, axis=1), mode="drop")
-    depth = jnp.zeros((d_cap,), jnp.int32).at[r].set(1, mode="drop")
-    child = jnp.full((d_cap, 4), -1, jnp.int32)
-    up = jnp.full((d_cap,), -1, jnp.int32)
+    # per-node state, padded by one chunk so that a chunk read at the end stays in bounds
+    cap = d_cap + chunk
+    ref = jnp.full((cap,), -1, jnp.int32).at[r].set(tree.samp_root, mode="drop")
+    ref_sums = jnp.zeros((cap, 4), jnp.float32).at[r].set(src_sums, mode="drop")
+    total = jnp.zeros((cap,), jnp.float32).at[r].set(jnp.sum(src_sums, axis=1), mode="drop")
+    depth = jnp.zeros((cap,), jnp.int32).at[r].set(1, mode="drop")
+    child = jnp.full((cap, 4), -1, jnp.int32)
+    up = jnp.full((cap,), -1, jnp.int32)
     count = jnp.sum(leaf).astype(jnp.int32)
-    flat = jnp.arange(4 * d_cap, dtype=jnp.int32)
-    parent, slot = flat // 4, flat % 4
+    slot = jnp.tile(jnp.arange(4, dtype=jnp.int32), chunk)
 
-    def level(lvl, st):
+    def nodes(lvl, lo, hi, st):
+        """Quadrants of nodes [lo, lo + chunk) ∩ [lo, hi) at depth ``lvl`` get their children."""
         child, up, depth, ref, ref_sums, total, count, dropped = st
-        frac = jnp.where(total[:, None] > 0,
-                         ref_sums / jnp.where(total > 0, total, 1.0)[:, None],
+        parent = lo + jnp.repeat(jnp.arange(chunk, dtype=jnp.int32), 4)
+        rows = lambda a: jax.lax.dynamic_slice_in_dim(a, lo, chunk)
+        c_ref, c_sums, c_total = rows(ref), rows(ref_sums), rows(total)
+        frac = jnp.where(c_total[:, None] > 0,
+                         c_sums / jnp.where(c_total > 0, c_total, 1.0)[:, None],
                          jnp.float32(0.25) ** lvl)
-        want = ((depth == lvl)[:, None] & (frac > rho)).reshape(-1)
+        want = (parent < hi) & (frac.reshape(-1) > rho)
         new = count + jnp.cumsum(want).astype(jnp.int32) - 1
         ok = want & (new < d_cap)
-        tgt = jnp.where(ok, new, d_cap)
-        rp = ref[parent]
+        tgt = jnp.where(ok, new, cap)
+        rp = jnp.repeat(c_ref, 4)
         rc = jnp.where(rp >= 0, samp.child[jnp.maximum(rp, 0), slot], -1)
-        c_sums = jnp.where((rc >= 0)[:, None], samp.sums[jnp.maximum(rc, 0)],
-                           (0.25 * ref_sums.reshape(-1))[:, None])
-        child = jnp.where(ok, new, child.reshape(-1)).reshape(d_cap, 4)
-        up = up.at[tgt].set(flat, mode="drop")
+        new_sums = jnp.where((rc >= 0)[:, None], samp.sums[jnp.maximum(rc, 0)],
+                             (0.25 * c_sums.reshape(-1))[:, None])
+        c_child = jnp.where(ok, new, rows(child).reshape(-1)).reshape(chunk, 4)
+        child = jax.lax.dynamic_update_slice_in_dim(child, c_child, lo, 0)
+        up = up.at[tgt].set(4 * parent + slot, mode="drop")
         depth = depth.at[tgt].set(lvl + 1, mode="drop")
         ref = ref.at[tgt].set(rc, mode="drop")
-        ref_sums = ref_sums.at[tgt].set(c_sums, mode="drop")
-        total = total.at[tgt].set(total[parent], mode="drop")
+        ref_sums = ref_sums.at[tgt].set(new_sums, mode="drop")
+        total = total.at[tgt].set(jnp.repeat(c_total, 4), mode="drop")
         count = count + jnp.sum(ok).astype(jnp.int32)
         dropped = dropped + jnp.sum(want & ~ok).astype(jnp.int32)
         return child, up, depth, ref, ref_sums, total, count, dropped
 
+    def level(lvl, carry):
+        lo, st = carry
+        hi = st[6]                       # the nodes at depth lvl are [lo, count)
+        steps = (hi - lo + chunk - 1) // chunk
+        st = jax.lax.fori_loop(0, steps, lambda j, st: nodes(lvl, lo + j * chunk, hi, st), st)
+        return hi, st
+
     st = (child, up, depth, ref, ref_sums, total, count, jnp.int32(0))
-    child, up, depth, _, _, _, count, dropped = jax.lax.fori_loop(1, MAX_DIR_DEPTH, level, st)
-    pool = DTreePool(child=child, sums=jnp.zeros((d_cap, 4), jnp.float32), up=up, depth=depth,
-                     count=count)
+    _, (child, up, depth, _, _, _, count, dropped) = jax.lax.fori_loop(
+        1, MAX_DIR_DEPTH, level, (jnp.int32(0), st))
+    pool = DTreePool(child=child[:d_cap], sums=jnp.zeros((d_cap, 4), jnp.float32), up=up[:d_cap],
+                     depth=depth[:d_cap], count=count)
     return tree._replace(building=pool, build_root=build_root), dropped
 
 
 @jax.jit
+def push_down(pool):
+    """Spread the energy held by inner quadrants (splat's box filter leaves a wholly covered
+    quadrant's share there) uniformly over their subtrees: top down, each of a child node's
+    four quadrants gets ¼ of its parent quadrant's sum. Returns the pool with all energy in
+    leaf quadrants (inner quadrants 0); the total is unchanged."""
+    def level(lvl, sums):
+        pending = sums.reshape(-1)[jnp.maximum(pool.up, 0)]
+        inherit = (pool.depth == lvl) & (pool.up >= 0)
+        return sums + jnp.where(inherit, 0.25 * pending, 0.0)[:, None]
+
+    sums = jax.lax.fori_loop(2, MAX_DIR_DEPTH + 1, level, pool.sums)
+    return pool._replace(sums=jnp.where(pool.child >= 0, 0.0, sums))
+
+
+@jax.jit
 def build(tree):
-    """Sum the building trees up to their roots; they become the sampling trees."""
-    pool = tree.building
+    """Sum the building trees up to their roots (after `push_down`); they become the
+    sampling trees."""
+    pool = push_down(tree.building)
     d_cap = pool.child.shape[0]
 
     def level(j, sums):

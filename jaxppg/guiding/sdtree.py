@@ -21,8 +21,9 @@ Densities. With s_i the quadrant sums of a node, the density on the unit square 
 p(u, v) = prod over the levels of 4 s_i / (s_0 + s_1 + s_2 + s_3) (0 where s_i = 0), and per
 steradian p / 4π (:mod:`~jaxppg.guiding.directions`). A leaf whose sampling tree has no
 energy or no weight is uniform, 1 / 4π. :func:`sample` warps ``u[2, N]`` hierarchically: at
-each level the u-half is chosen with the first number by the column sums and the v-half
-with the second by the sums within the column, and both numbers are rescaled into the choice.
+each level one of the two numbers, alternately, picks the quadrant by the cumulative shares
+s_0, s_0 + s_1, ... of Σ s and is rescaled into the share picked; in the leaf quadrant
+reached, both numbers place the point uniformly.
 
 Payload. ``payload`` is any pytree of arrays with leading dimension S (by default
 :class:`~jaxppg.guiding.alpha.LeafState`: θ = 0 and fresh Adam state); a spatial split
@@ -158,20 +159,22 @@ def to_cube(tree, x):
 def leaf_of(tree, p):
     """Leaf index ``[N]`` containing cube-unit points ``p [3, N]`` (a while loop over depth).
 
-    Lanes still descending at step i are all at depth i, so the split axis i mod 3 is a scalar.
-    """
+    Lanes still descending at step i are all at depth i, so the split axis i mod 3 is a scalar;
+    the side taken is binary digit i // 3 + 1 of the point's coordinate on that axis, read from
+    the coordinates scaled to 2^(MAX_SPATIAL_DEPTH / 3)-bit integers (exact for p in [0, 1))."""
+    bits = MAX_SPATIAL_DEPTH // 3
+    cells = (p * float(1 << bits)).astype(jnp.uint32)
+
     def body(s):
-        node, q, i, _ = s
+        node, i, _ = s
         ch = tree.s_child[node]
         inner = ch >= 0
-        axis = i % 3
-        qa = q[axis] * 2.0
-        bit = qa >= 1.0
-        q = q.at[axis].set(jnp.where(inner, qa - bit, q[axis]))
-        return jnp.where(inner, ch + bit, node), q, i + 1, jnp.any(inner)
+        coord = jax.lax.dynamic_index_in_dim(cells, i % 3, 0, keepdims=False)
+        side = ((coord >> (bits - 1 - i // 3).astype(jnp.uint32)) & 1).astype(jnp.int32)
+        return jnp.where(inner, ch + side, node), i + 1, jnp.any(inner)
 
-    init = (jnp.zeros(p.shape[1], jnp.int32), p, jnp.int32(0), jnp.bool_(True))
-    return jax.lax.while_loop(lambda s: s[3], body, init)[0]
+    init = (jnp.zeros(p.shape[1], jnp.int32), jnp.int32(0), jnp.bool_(True))
+    return jax.lax.while_loop(lambda s: s[2], body, init)[0]
 
 
 @jax.jit
@@ -195,6 +198,12 @@ def quadrant(uv):
     return hi[0].astype(jnp.int32) + 2 * hi[1].astype(jnp.int32), jnp.where(hi, 2.0 * uv - 1.0, 2.0 * uv)
 
 
+def _pick(q, values):
+    """``values[q]`` per lane for a quadrant index ``q [N]`` and four ``[N]`` values."""
+    v0, v1, v2, v3 = values
+    return jnp.where(q >= 2, jnp.where(q == 3, v3, v2), jnp.where(q == 1, v1, v0))
+
+
 def square_walk(pool, root, x, sampling):
     """One descent through the D-trees at ``root [N]``, per lane either warping or evaluating.
 
@@ -209,25 +218,26 @@ def square_walk(pool, root, x, sampling):
     def body(s):
         node, xi, origin, size, factor, active, _ = s
         b = 4 * node
-        s0, s1, s2, s3 = sums[b], sums[b + 1], sums[b + 2], sums[b + 3]
-        tot = s0 + s1 + s2 + s3
-        safe_tot = jnp.where(tot > 0, tot, 1.0)
-        left = s0 + s2
-        warp_u, xu = _split(xi[0], left / safe_tot)
-        low = jnp.where(warp_u, s1, s0)
-        col = jnp.where(warp_u, s1 + s3, left)
-        warp_v, xv = _split(xi[1], low / jnp.where(col > 0, col, 1.0))
+        sq = [sums[b + i] for i in range(4)]
+        tot = sq[0] + sq[1] + sq[2] + sq[3]
+        inv = jnp.where(tot > 0, 1.0 / jnp.where(tot > 0, tot, 1.0), 0.0)
+        # cumulative shares; a threshold past which only empty quadrants lie is never reached
+        c1 = jnp.where(sq[1] + sq[2] + sq[3] > 0, sq[0] * inv, 2.0)
+        c2 = jnp.where(sq[2] + sq[3] > 0, (sq[0] + sq[1]) * inv, 2.0)
+        c3 = jnp.where(sq[3] > 0, (sq[0] + sq[1] + sq[2]) * inv, 2.0)
+        drawn = (xi[0] >= c1).astype(jnp.int32) + (xi[0] >= c2) + (xi[0] >= c3)
         point_q, point_x = quadrant(xi)
-        right_u = jnp.where(sampling, warp_u, (point_q & 1) == 1)
-        up_v = jnp.where(sampling, warp_v, point_q >= 2)
-        si = jnp.where(right_u, jnp.where(up_v, s3, s1), jnp.where(up_v, s2, s0))
-        f = jnp.where(si > 0, 4.0 * si / safe_tot, 0.0)
+        q = jnp.where(sampling, drawn, point_q)
+        share = _pick(q, sq) * inv
+        f = 4.0 * share
+        rescaled = (xi[0] - _pick(q, (0.0, c1, c2, c3))) / jnp.where(share > 0, share, 1.0)
+        warped = jnp.stack([xi[1], jnp.clip(rescaled, 0.0, ONE_MINUS)])   # swap: alternate
         half = 0.5 * size
-        step = jnp.stack([right_u, up_v]).astype(jnp.float32) * half
-        ch = child[b + right_u + 2 * up_v]
+        step = jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * half
+        ch = child[b + q]
         factor = jnp.where(active, factor * f, factor)
         origin = jnp.where(active, origin + step, origin)
-        xi = jnp.where(active, jnp.where(sampling, jnp.stack([xu, xv]), point_x), xi)
+        xi = jnp.where(active, jnp.where(sampling, warped, point_x), xi)
         size = jnp.where(active, half, size)
         active = active & (ch >= 0) & (f > 0)
         return jnp.where(active, ch, node), xi, origin, size, factor, active, jnp.any(active)
@@ -254,14 +264,6 @@ def pdf(tree, leaf, w):
     """Solid-angle density ``[N]`` of the leaves' sampling D-trees at unit directions ``w [3, N]``."""
     p = square_pdf(tree.sampling, tree.samp_root[leaf], to_square(w))
     return jnp.where(_is_built(tree, leaf), p, 1.0) * INV_FOUR_PI
-
-
-def _split(xi, p):
-    """Choose the upper part (``xi >= p``) and rescale ``xi`` into the chosen part."""
-    upper = xi >= p
-    lo_part = xi / jnp.where(p > 0, p, 1.0)
-    hi_part = (xi - p) / jnp.where(p < 1, 1.0 - p, 1.0)
-    return upper, jnp.clip(jnp.where(upper, hi_part, lo_part), 0.0, ONE_MINUS)
 
 
 @jax.jit

@@ -22,8 +22,11 @@ Cost with fixed shapes. ``nearest`` and ``stochastic`` are one or two fixed-shap
 (while loops over depth). ``box`` first descends to the deepest node that contains the
 whole footprint, then walks that subtree depth first, stacklessly (child pointers down,
 parent pointers up), as a ``lax.while_loop`` over the whole batch. Directionally one step
-enters a node (splatting at once into all its overlapped leaf quadrants) or leaves it, so a
-record takes 2 x (nodes overlapping its footprint) - 1 steps; spatially one step visits a
+enters a node (splatting at once into all its overlapped leaf quadrants) or leaves it; a
+quadrant that the footprint covers wholly gets its energy as one sum, which holds for the
+quadrant's whole subtree (spread uniformly over it: `refine.push_down`, before the build),
+so the walk enters only the nodes the footprint's border crosses: a record takes
+2 x (such nodes) - 1 steps however finely the covered part is refined. Spatially one step visits a
 node (splatting into it if it is an overlapped leaf) or climbs one level. The loop runs for
 the largest step count in the batch, each step O(N) work; a footprint overlaps at most the
 nodes of its tree, so the walk always ends. A spatial step that reaches a leaf runs the
@@ -115,8 +118,10 @@ def _dir_box(pool, root, uv, energy, active):
         cond0, body0, (root, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32), active))
 
     # One step per node entered or left. Entering a node splats into all its overlapped leaf
-    # quadrants at once; then the walk descends into the first overlapped child node at a
-    # slot >= `slot`, or leaves the node (to the parent, resuming after this node's slot).
+    # quadrants and all its wholly covered inner quadrants at once (the latter hold it for
+    # their subtree, see `refine.push_down`); then the walk descends into the first partly
+    # overlapped child node at a slot >= `slot`, or leaves the node (to the parent, resuming
+    # after this node's slot).
     # state: node, its lower corner and side, next slot to consider, entered?, done
     def cond(st):
         return jnp.any(~st[6])
@@ -131,11 +136,12 @@ def _dir_box(pool, root, uv, energy, active):
                 + _overlap(f[1] - 1.0, f[1] - 1.0 + s, clo[1], clo[1] + h))
         ov = ov_u * ov_v                                            # [4, N]
         ch = pool.child[node].T                                     # [4, N]
-        emit = (~done & ~entered)[None, :] & (ov > 0) & (ch < 0)
+        covered = (ov_u >= h) & (ov_v >= h)         # exact: corners and sides are dyadic
+        emit = (~done & ~entered)[None, :] & (ov > 0) & ((ch < 0) | covered)
         tgt = jnp.where(emit, node[None, :], sums.shape[0])
         sums = sums.at[tgt, jnp.arange(4)[:, None]].add(
             jnp.where(emit, energy * ov * inv_area, 0.0), mode="drop")
-        cand = (ov > 0) & (ch >= 0) & (jnp.arange(4)[:, None] >= slot[None, :])
+        cand = (ov > 0) & (ch >= 0) & ~covered & (jnp.arange(4)[:, None] >= slot[None, :])
         has = jnp.any(cand, axis=0) & ~done
         j = jnp.argmax(cand, axis=0).astype(jnp.int32)
         nxt = jnp.take_along_axis(ch, j[None, :], axis=0)[0]

@@ -51,8 +51,8 @@ def _launch(arrays, settings, width, height, m, film, key):
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
                                       jax.random.uniform(k_jitter, (2, m * num_pixels)))
-    radiance, rays, _ = trace(arrays, settings, k_trace, origin, direction)
-    return film_ops.accumulate(film, radiance), rays
+    radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction)
+    return film_ops.accumulate(film, radiance), tally.rays
 
 
 _launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4))

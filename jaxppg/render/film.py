@@ -24,13 +24,16 @@ def empty_film(num_pixels: int) -> Film:
                 rejected=jnp.asarray(0, jnp.int32))
 
 
-def accumulate(film: Film, values) -> Film:
-    """Add ``values[3, m·P]``: m samples for each of the P pixels (sample i belongs to pixel i mod P)."""
+def accumulate(film: Film, values, count=None) -> Film:
+    """Add ``values[3, m·P]``: m samples for each of the P pixels (sample i belongs to pixel
+    i mod P). With ``count`` (≤ m, may be traced) only the first ``count`` samples per pixel
+    were traced; the rest must be 0 and are not counted."""
     num_pixels = film.sum.shape[1]
     finite = jnp.isfinite(vecmath.max3(values)) & jnp.isfinite(vecmath.mean3(values))
     values = jnp.where(finite, values, 0.0).reshape(3, -1, num_pixels)
+    count = values.shape[1] if count is None else count
     return Film(sum=film.sum + values.sum(axis=1), sum_sq=film.sum_sq + (values * values).sum(axis=1),
-                samples=film.samples + values.shape[1],
+                samples=film.samples + count,
                 rejected=film.rejected + jnp.sum(~finite).astype(jnp.int32))
 
 

@@ -41,6 +41,19 @@ class PathSettings(NamedTuple):
     record_vertices: int = 0
 
 
+class Tally(NamedTuple):
+    """Counts summed over a batch: rays traced (closest-hit and shadow), and at guided
+    vertices that sampled a non-delta direction, their number and Σ α (for the stats)."""
+    rays: jnp.ndarray         # [] int32
+    vertices: jnp.ndarray     # [] int32
+    alpha_sum: jnp.ndarray    # [] float32
+
+
+def _empty_tally():
+    return Tally(rays=jnp.asarray(0, jnp.int32), vertices=jnp.asarray(0, jnp.int32),
+                 alpha_sum=jnp.asarray(0.0, jnp.float32))
+
+
 class _State(NamedTuple):
     depth: jnp.ndarray        # [] bounce counter = index of the vertex being hit
     origin: jnp.ndarray       # [3, N]
@@ -50,7 +63,7 @@ class _State(NamedTuple):
     alive: jnp.ndarray        # [N] bool
     prev_pdf: jnp.ndarray     # [N] solid-angle pdf of the direction that was sampled last
     prev_delta: jnp.ndarray   # [N] bool: that direction came from a delta lobe (or the camera)
-    rays: jnp.ndarray         # [] rays traced so far (closest-hit and shadow)
+    tally: Tally
     records: Optional[records.VertexRecords]
     index: Optional[jnp.ndarray] = None   # [N] uint32 path ids (RNG counter); None: 0..N-1
 
@@ -121,7 +134,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
                      state.depth, index)
     d = state.direction
     hit = accel.intersect(scene.accel, state.origin, d, jnp.full((n,), jnp.inf))
-    rays = state.rays + jnp.sum(state.alive, dtype=jnp.int32)
+    rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
     s = vecmath.once(surface_at, tris, hit)
     rec = state.records
     nee_on = settings.nee if guide is None else (settings.nee & guide.nee_on)
@@ -173,6 +186,11 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
         vs = vecmath.once(lambda *a: mixture.sample(guide, *a), mats, mid, leaf, frame, wi,
                           u[6], u[3], u[4:6], u[7:9])
     throughput = state.throughput * vs.weight
+    tally = Tally(rays=rays, vertices=state.tally.vertices, alpha_sum=state.tally.alpha_sum)
+    if guide is not None:
+        counted = active & (vs.pdf > 0) & ~vs.delta
+        tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
+                               alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, guide.alpha[leaf], 0.0)))
     if rec is not None:
         rec = records.write_vertex(rec, state.depth, active & (vs.pdf > 0), s.p, vs, throughput)
     depth = state.depth + 1
@@ -183,7 +201,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
     alive = active & survives & (vecmath.max3(throughput) > 0)
     return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction), direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
-                  prev_pdf=vs.pdf, prev_delta=vs.delta, rays=rays, records=rec,
+                  prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=rec,
                   index=state.index)
 
 
@@ -197,7 +215,7 @@ _LANE_FIELDS = ("origin", "direction", "throughput", "radiance", "alive", "prev_
                 "prev_delta", "index")
 
 
-def _compacted_bounce(scene, settings, key, state: _State) -> _State:
+def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     """One bounce of the live paths only: they are packed first, so it runs on the
     ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail.
 
@@ -207,46 +225,47 @@ def _compacted_bounce(scene, settings, key, state: _State) -> _State:
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
 
-    def chunk(rays, c):
+    def chunk(tally, c):
         lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
                  for f in _LANE_FIELDS}
-        sub = state._replace(rays=rays, **lanes)
+        sub = state._replace(tally=tally, **lanes)
 
         def traced(sub):
-            out = _bounce(scene, settings, None, key, sub)
-            return out.rays, {f: getattr(out, f) for f in _LANE_FIELDS}
+            out = _bounce(scene, settings, guide, key, sub)
+            return out.tally, {f: getattr(out, f) for f in _LANE_FIELDS}
 
-        return jax.lax.cond(c * CHUNK < live, traced, lambda sub: (sub.rays, lanes), sub)
+        return jax.lax.cond(c * CHUNK < live, traced, lambda sub: (sub.tally, lanes), sub)
 
-    rays, out = jax.lax.scan(chunk, state.rays, jnp.arange(count, dtype=jnp.int32))
+    tally, out = jax.lax.scan(chunk, state.tally, jnp.arange(count, dtype=jnp.int32))
     # [count, ..., CHUNK] -> [..., N]
     out = {f: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n) for f, x in out.items()}
-    return _compact(state._replace(depth=state.depth + 1, rays=rays, **out))
+    return _compact(state._replace(depth=state.depth + 1, tally=tally, **out))
 
 
-def trace(scene, settings: PathSettings, key, origin, direction, guide=None):
-    """Radiance ``[3, N]`` arriving along the rays ``(origin, direction)``, the number of rays
-    traced, and (with a guide and ``settings.record_vertices > 0``) the vertex records.
+def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None):
+    """Radiance ``[3, N]`` arriving along the rays ``(origin, direction)``, the batch's
+    `Tally`, and (with a guide and ``settings.record_vertices > 0``) the vertex records.
 
-    Without a guide and for N > ``CHUNK``, the paths are compacted after every bounce and
-    only the chunks holding live paths are traced (`_compacted_bounce`); with a guide every
-    bounce runs on the whole batch (the vertex records stay in path order).
+    Without vertex records and for N > ``CHUNK``, the paths are compacted after every bounce
+    and only the chunks holding live paths are traced (`_compacted_bounce`); with records
+    every bounce runs on the whole batch (the records stay in path order). With ``live``
+    (may be traced) only the first ``live`` rays are traced; the others return 0.
     """
     n = origin.shape[1]
     limit = UNBOUNDED_DEPTH if settings.max_depth < 0 else settings.max_depth
     keep = guide is not None and settings.record_vertices > 0
-    chunked = guide is None and n > CHUNK
+    chunked = not keep and n > CHUNK
     lanes = -(-n // CHUNK) * CHUNK if chunked else n
     pad = lanes - n                     # padding lanes start dead
     state = _State(depth=jnp.asarray(0, jnp.int32), origin=jnp.pad(origin, ((0, 0), (0, pad))),
                    direction=jnp.pad(direction, ((0, 0), (0, pad))),
                    throughput=jnp.ones((3, lanes)), radiance=jnp.zeros((3, lanes)),
-                   alive=jnp.arange(lanes) < n, prev_pdf=jnp.zeros((lanes,)),
-                   prev_delta=jnp.ones((lanes,), bool), rays=jnp.asarray(0, jnp.int32),
+                   alive=jnp.arange(lanes) < (n if live is None else jnp.minimum(live, n)), prev_pdf=jnp.zeros((lanes,)),
+                   prev_delta=jnp.ones((lanes,), bool), tally=_empty_tally(),
                    records=records.empty(settings.record_vertices, n) if keep else None,
                    index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None)
     if chunked:
-        step = lambda st: _compacted_bounce(scene, settings, key, st)
+        step = lambda st: _compacted_bounce(scene, settings, guide, key, st)
     else:
         step = lambda st: _bounce(scene, settings, guide, key, st)
     state = jax.lax.while_loop(lambda st: jnp.any(st.alive) & (st.depth < limit), step, state)
@@ -254,4 +273,4 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None):
     if chunked:   # back to path order
         radiance = jnp.zeros_like(radiance).at[:, state.index.astype(jnp.int32)].set(
             radiance, unique_indices=True)[:, :n]
-    return radiance, state.rays, state.records
+    return radiance, state.tally, state.records
