@@ -7,7 +7,8 @@ relMSE = mean over pixels and channels of (x − ref)² / (ref² + 0.01) against
 reference (Mitsuba 3 at --ref-spp, cached as out/reference-SCENE-RES-SPP.exr).
 For each spp budget every method (--methods, default all) renders at equal spp; PT also
 renders for the time the last method (`improved` by default) took (equal time). Prints one
-table per scene, with guided cost per sample relative to PT. "relMSE·s vs PT" is the inverse
+table per scene, with guided cost per sample relative to PT. Times are render seconds;
+compilation is timed apart (last column) for every method alike. "relMSE·s vs PT" is the inverse
 efficiency (MSE ∝ 1/time for unbiased estimators): below 1 beats PT at equal time.
 """
 import argparse
@@ -70,12 +71,14 @@ def main():
         scene = jaxppg.load_scene(path, res=str(args.res))
         ref = reference(path, args.res, args.ref_spp, args.ref_variant)
         print(f"\n{name} ({args.res}x{args.res}, nee {nee}, reference {args.ref_spp} spp)")
-        print(f"{'spp':>6} {'method':<22}{'relMSE':>12}{'seconds':>10}{'vs PT':>8}{'relMSE·s vs PT':>17}")
+        print(f"{'spp':>6} {'method':<22}{'relMSE':>12}{'seconds':>10}{'vs PT':>8}{'relMSE·s vs PT':>17}"
+              f"{'compile s':>11}")
         for spp in args.spp:
             pt_image, pt_stats, _ = render_path(scene, spp=spp, nee="always" if nee == "always" else "never")
             pt = rel_mse(pt_image, ref)
             pt_cost = pt * pt_stats["render_seconds"]
-            print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}{1.0:>17.2f}")
+            print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}{1.0:>17.2f}"
+                  f"{pt_stats['compile_seconds']:>11.1f}")
             runs = [(label, parameters.resolve("paper", over)) for label, over in METHODS.items()]
             runs.append(("improved", parameters.resolve("improved")))
             runs = [(label, params) for label, params in runs if label in args.methods]
@@ -84,7 +87,7 @@ def main():
                 err = rel_mse(result.image, ref)
                 cost = err * result.stats["render_seconds"]
                 print(f"{spp:>6} {label:<22}{err:>12.4g}{result.stats['render_seconds']:>10.2f}{err / pt:>8.2f}"
-                      f"{cost / pt_cost:>17.2f}")
+                      f"{cost / pt_cost:>17.2f}{result.stats['compile_seconds']:>11.1f}")
             seconds = result.stats["render_seconds"]
             pt_image, pt_stats, _ = render_path(scene, seconds=seconds, nee="always" if nee == "always" else "never")
             pt_t = rel_mse(pt_image, ref)

@@ -1,11 +1,14 @@
 """The guided path tracer (`ppg`): iterative learning of the SD-tree and α (PPG-SPEC §2–§7).
 
 Per iteration k: refine the SD-tree (split rule and D-tree rebuild), render 2^k passes of
-`sppPerPass` samples per pixel, each pass one compiled call that traces the paths with
-guided sampling and, except in the final iteration, splats the vertex records into the
-building trees and trains α; then build (the building trees become the sampling trees).
-Iteration 0 samples the BSDF alone. The final image combines the iterations' images
-(`combine`), with each iteration's variance estimate and weight in the stats.
+`sppPerPass` samples per pixel, then build (the building trees become the sampling trees).
+A learning pass is one compiled call (`learning_pass`) that traces the paths with guided
+sampling, splats their vertex records into the building trees and trains α. The final
+iteration learns nothing, so its passes are traced several at a time (`final_passes`, up to
+`MAX_PATHS_PER_LAUNCH` paths) as one compacted wavefront without records. Iteration 0
+samples the BSDF alone. The final image combines the iterations' images (`combine`), with
+each iteration's variance estimate and weight in the stats. Compilation (of both pass
+functions, refine and build) is timed apart from rendering.
 
 NEE: `never`, `always`, or `kickstart` (on for the first 128 spp; records made while it is on
 get statistical weight ½).
