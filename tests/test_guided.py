@@ -1,4 +1,6 @@
 """The guided integrator: schedule, parameters, agreement with Mitsuba 3, learned α behaviour."""
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -6,7 +8,10 @@ import jaxppg
 from estimates import block_means, bonferroni_z, z_scores
 from jaxppg.errors import JaxppgError
 from jaxppg.guiding import parameters, schedule
-from jaxppg.guiding.integrator import render_ppg
+from jaxppg.guiding.integrator import _trace_guided, render_ppg
+from jaxppg.render import film as film_ops
+from jaxppg.render.driver import path_settings
+from jaxppg.render.path import CHUNK
 from mitsuba_reference import AGREEMENT_DEFAULTS, mitsuba_render
 
 SCENES = jaxppg.api.BUNDLED_SCENES
@@ -45,6 +50,35 @@ def test_presets_and_reference_names():
                         ({"sTreeThreshold": "lots"}, "sTreeThreshold"), ({"nosuch": "1"}, "nosuch")]:
         with pytest.raises(JaxppgError, match=needle):
             parameters.resolve(None, bad)
+
+
+def test_a_wavefront_of_the_first_live_paths_gives_them_the_full_batchs_radiance():
+    """The final iteration's last batch traces only its first ``count`` passes (``live``
+    paths): they get exactly what the full batch gives them (each path's random numbers
+    are keyed by its index, also when compacted: N > CHUNK), the rest 0, and the film
+    counts ``count`` samples per pixel."""
+    scene = jaxppg.load_scene(SCENES / "cornell-box.xml", res="16")
+    params = parameters.resolve("improved")
+    tree = render_ppg(scene, params, spp=8, nee="always").tree
+    settings = path_settings(scene, "always")
+    passes, count = 160, 97
+    n = passes * 16 * 16
+    assert n > CHUNK
+    trace = jax.jit(lambda live: _trace_guided(scene.arrays, settings, params, 16, 16, passes, tree,
+                                               jax.random.key(4), jnp.asarray(True),
+                                               jnp.asarray(True), live))
+    full, full_tally, _ = trace(n)
+    part, part_tally, _ = trace(count * 16 * 16)
+    full, part = np.asarray(full), np.asarray(part)
+    live = count * 16 * 16
+    assert np.any(full[:, live:] > 0)
+    np.testing.assert_array_equal(part[:, :live], full[:, :live])
+    assert not np.any(part[:, live:])
+    assert 0 < int(part_tally.rays) < int(full_tally.rays)
+    film = film_ops.accumulate(film_ops.empty_film(16 * 16), jnp.asarray(part), count)
+    assert int(film.samples) == count
+    np.testing.assert_allclose(np.asarray(film_ops.mean(film)),
+                               full[:, :live].reshape(3, count, -1).mean(axis=1), rtol=1e-5, atol=1e-7)
 
 
 def guided(name, spp, nee="never", preset="improved", res=32, seed=0, **overrides):

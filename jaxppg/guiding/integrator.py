@@ -99,7 +99,7 @@ def final_passes(arrays, settings: PathSettings, params: GuidingParameters, widt
     return film_ops.accumulate(film, radiance, count * m), tally
 
 
-def final_batch(num_pixels, spp_per_pass, final_passes_planned=None):
+def _final_batch(num_pixels, spp_per_pass, final_passes_planned=None):
     """Passes traced per call in the final iteration: as many as fit `MAX_PATHS_PER_LAUNCH`
     paths, and no more than the plan's final iteration has."""
     cap = max(1, MAX_PATHS_PER_LAUNCH // (num_pixels * spp_per_pass))
@@ -107,8 +107,8 @@ def final_batch(num_pixels, spp_per_pass, final_passes_planned=None):
 
 
 class _Compiled:
-    """The two compiled pass functions of a render, compiled when first needed; the seconds
-    spent compiling are kept apart from render time."""
+    """A render's compiled functions: the two pass functions, compiled when first needed,
+    and refine and build; the seconds spent compiling are kept apart from render time."""
 
     def __init__(self, scene, settings, params, tree, film, root, final_size):
         self.static = (settings, params, scene.width, scene.height)
@@ -179,7 +179,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
     total_passes = None if plan is None else sum(plan)
     compiled = _Compiled(scene, settings, params, tree, film, root,
-                         final_batch(width * height, m, None if plan is None else plan[-1]))
+                         _final_batch(width * height, m, None if plan is None else plan[-1]))
     compiled.refinement(params)
     if plan is None or len(plan) > 1:
         compiled.learning()

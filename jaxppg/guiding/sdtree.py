@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import vecmath
 from ..errors import JaxppgError
 from . import alpha
 from .directions import INV_FOUR_PI, ONE_MINUS, from_square, to_square
@@ -204,6 +205,49 @@ def _pick(q, values):
     return jnp.where(q >= 2, jnp.where(q == 3, v3, v2), jnp.where(q == 1, v1, v0))
 
 
+TAIL_FRACTION = 8   # the last levels of a descent run packed into N / TAIL_FRACTION lanes
+
+
+class _Walk(NamedTuple):
+    node: jax.Array      # [N] current node
+    xi: jax.Array        # [2, N] the sample (sampling lanes) or point, rescaled into the node
+    origin: jax.Array    # [2, N] lower corner of the node's region
+    size: jax.Array      # [N] its side
+    factor: jax.Array    # [N] density of the quadrants taken so far
+    active: jax.Array    # [N] bool: still descending
+    sampling: jax.Array  # [N] bool
+
+
+def _descend(pool, w: _Walk) -> _Walk:
+    """One level of `square_walk` for the active lanes."""
+    sums, child = pool.sums.reshape(-1), pool.child.reshape(-1)
+    b = 4 * w.node
+    sq = [sums[b + i] for i in range(4)]
+    tot = sq[0] + sq[1] + sq[2] + sq[3]
+    inv = jnp.where(tot > 0, 1.0 / jnp.where(tot > 0, tot, 1.0), 0.0)
+    # cumulative shares; a threshold past which only empty quadrants lie is never reached
+    c1 = jnp.where(sq[1] + sq[2] + sq[3] > 0, sq[0] * inv, 2.0)
+    c2 = jnp.where(sq[2] + sq[3] > 0, (sq[0] + sq[1]) * inv, 2.0)
+    c3 = jnp.where(sq[3] > 0, (sq[0] + sq[1] + sq[2]) * inv, 2.0)
+    drawn = (w.xi[0] >= c1).astype(jnp.int32) + (w.xi[0] >= c2) + (w.xi[0] >= c3)
+    point_q, point_x = quadrant(w.xi)
+    q = jnp.where(w.sampling, drawn, point_q)
+    share = _pick(q, sq) * inv
+    f = 4.0 * share
+    rescaled = (w.xi[0] - _pick(q, (0.0, c1, c2, c3))) / jnp.where(share > 0, share, 1.0)
+    warped = jnp.stack([w.xi[1], jnp.clip(rescaled, 0.0, ONE_MINUS)])   # swap: alternate
+    half = 0.5 * w.size
+    step = jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * half
+    ch = child[b + q]
+    on = w.active
+    active = on & (ch >= 0) & (f > 0)
+    return _Walk(node=jnp.where(active, ch, w.node),
+                 xi=jnp.where(on, jnp.where(w.sampling, warped, point_x), w.xi),
+                 origin=jnp.where(on, w.origin + step, w.origin),
+                 size=jnp.where(on, half, w.size), factor=jnp.where(on, w.factor * f, w.factor),
+                 active=active, sampling=w.sampling)
+
+
 def square_walk(pool, root, x, sampling):
     """One descent through the D-trees at ``root [N]``, per lane either warping or evaluating.
 
@@ -211,42 +255,24 @@ def square_walk(pool, root, x, sampling):
     module docstring); elsewhere it is the point ``uv`` whose density is wanted. Either way each
     level multiplies the density by 4 s_q / Σ s for the quadrant q taken, so sampling a
     direction and evaluating another share one loop. Returns ``(uv [2, N], p_square [N])``:
-    the warped point (sampling lanes) or ``x`` itself, and the density there."""
+    the warped point (sampling lanes) or ``x`` itself, and the density there.
+
+    Most lanes end after a few levels while a few descend into deep subtrees, so once at
+    most N / `TAIL_FRACTION` lanes are active they are packed into that many lanes, which
+    finish the descent, and are written back."""
     n = root.shape[0]
-    sums, child = pool.sums.reshape(-1), pool.child.reshape(-1)
-
-    def body(s):
-        node, xi, origin, size, factor, active, _ = s
-        b = 4 * node
-        sq = [sums[b + i] for i in range(4)]
-        tot = sq[0] + sq[1] + sq[2] + sq[3]
-        inv = jnp.where(tot > 0, 1.0 / jnp.where(tot > 0, tot, 1.0), 0.0)
-        # cumulative shares; a threshold past which only empty quadrants lie is never reached
-        c1 = jnp.where(sq[1] + sq[2] + sq[3] > 0, sq[0] * inv, 2.0)
-        c2 = jnp.where(sq[2] + sq[3] > 0, (sq[0] + sq[1]) * inv, 2.0)
-        c3 = jnp.where(sq[3] > 0, (sq[0] + sq[1] + sq[2]) * inv, 2.0)
-        drawn = (xi[0] >= c1).astype(jnp.int32) + (xi[0] >= c2) + (xi[0] >= c3)
-        point_q, point_x = quadrant(xi)
-        q = jnp.where(sampling, drawn, point_q)
-        share = _pick(q, sq) * inv
-        f = 4.0 * share
-        rescaled = (xi[0] - _pick(q, (0.0, c1, c2, c3))) / jnp.where(share > 0, share, 1.0)
-        warped = jnp.stack([xi[1], jnp.clip(rescaled, 0.0, ONE_MINUS)])   # swap: alternate
-        half = 0.5 * size
-        step = jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * half
-        ch = child[b + q]
-        factor = jnp.where(active, factor * f, factor)
-        origin = jnp.where(active, origin + step, origin)
-        xi = jnp.where(active, jnp.where(sampling, warped, point_x), xi)
-        size = jnp.where(active, half, size)
-        active = active & (ch >= 0) & (f > 0)
-        return jnp.where(active, ch, node), xi, origin, size, factor, active, jnp.any(active)
-
-    init = (root, x, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32),
-            jnp.ones(n, jnp.float32), jnp.ones(n, bool), jnp.bool_(True))
-    _, xi, origin, size, factor, _, _ = jax.lax.while_loop(lambda s: s[6], body, init)
-    top = jnp.nextafter(origin + size, 0.0)
-    return jnp.where(sampling, jnp.minimum(origin + size * xi, top), x), factor
+    tail = max(1, n // TAIL_FRACTION)
+    w = _Walk(node=root, xi=x, origin=jnp.zeros((2, n), jnp.float32),
+              size=jnp.ones(n, jnp.float32), factor=jnp.ones(n, jnp.float32),
+              active=jnp.ones(n, bool), sampling=sampling)
+    w = jax.lax.while_loop(lambda w: jnp.sum(w.active, dtype=jnp.int32) > tail,
+                           lambda w: _descend(pool, w), w)
+    lanes = vecmath.live_first(w.active)[:tail]
+    packed = jax.tree.map(lambda a: vecmath.take(a, lanes), w)
+    packed = jax.lax.while_loop(lambda w: jnp.any(w.active), lambda w: _descend(pool, w), packed)
+    w = jax.tree.map(lambda a, b: a.at[..., lanes].set(b, unique_indices=True), w, packed)
+    top = jnp.nextafter(w.origin + w.size, 0.0)
+    return jnp.where(sampling, jnp.minimum(w.origin + w.size * w.xi, top), x), w.factor
 
 
 def square_pdf(pool, root, uv):
