@@ -11,7 +11,8 @@ Directional trees (D-trees). Two node pools of equal capacity D, ``sampling`` an
 ``building`` (:class:`DTreePool`). A node has four quadrants; quadrant index bit 0 is set for
 u >= 1/2 and bit 1 for v >= 1/2 (coordinates rescaled into the quadrant at each level).
 ``child[n, i]`` is the node subdividing quadrant i (-1: a leaf quadrant) and ``sums[n, i]`` the
-energy recorded in quadrant i. ``up[n] = 4 * parent + slot`` (-1 for a root) and ``depth[n]``
+energy recorded in quadrant i (in a building tree, an inner quadrant's sum is energy still
+to be spread uniformly over its subtree: `refine.push_down`). ``up[n] = 4 * parent + slot`` (-1 for a root) and ``depth[n]``
 (root = 1; a node at depth d has quadrants of side 2^-d; depth <= :data:`MAX_DIR_DEPTH`).
 Every spatial leaf ``l`` owns the D-trees rooted at ``samp_root[l]`` and ``build_root[l]``,
 with statistical weights ``samp_weight[l]`` / ``build_weight[l]``. The two children of a
