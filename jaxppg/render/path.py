@@ -186,7 +186,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
         vs = vecmath.once(lambda *a: mixture.sample(guide, *a), mats, mid, leaf, frame, wi,
                           u[6], u[3], u[4:6], u[7:9])
     throughput = state.throughput * vs.weight
-    tally = Tally(rays=rays, vertices=state.tally.vertices, alpha_sum=state.tally.alpha_sum)
+    tally = state.tally._replace(rays=rays)
     if guide is not None:
         counted = active & (vs.pdf > 0) & ~vs.delta
         tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
@@ -260,7 +260,8 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     state = _State(depth=jnp.asarray(0, jnp.int32), origin=jnp.pad(origin, ((0, 0), (0, pad))),
                    direction=jnp.pad(direction, ((0, 0), (0, pad))),
                    throughput=jnp.ones((3, lanes)), radiance=jnp.zeros((3, lanes)),
-                   alive=jnp.arange(lanes) < (n if live is None else jnp.minimum(live, n)), prev_pdf=jnp.zeros((lanes,)),
+                   alive=jnp.arange(lanes) < (n if live is None else jnp.minimum(live, n)),
+                   prev_pdf=jnp.zeros((lanes,)),
                    prev_delta=jnp.ones((lanes,), bool), tally=_empty_tally(),
                    records=records.empty(settings.record_vertices, n) if keep else None,
                    index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None)
