@@ -202,17 +202,18 @@ def test_train_steps_each_leaf_once_per_usable_record():
     assert float(theta[1]) == 0.0 and float(theta[0]) < 0 and float(theta[3]) < 0
 
 
-def test_train_equals_one_step_per_record_in_record_order():
+@pytest.mark.parametrize("num_leaves,n", [(4, 11), (3 * alpha.SLOTS + 5, 400)])  # one group, several
+def test_train_equals_one_step_per_record_in_record_order(num_leaves, n):
     rng = np.random.default_rng(7)
-    leaf = np.array([0, 2, 2, 0, 2, 3, 3, 0, 2, 3, 0])
-    n = leaf.size
+    leaf = np.concatenate([[0, 2, 2, 0, 2, 3, 3, 0, 2, 3, 0], rng.integers(2, num_leaves, n - 11)])
     s = samples(leaf, rng.uniform(0.5, 2, n), rng.uniform(0, 3, n), rng.uniform(0.1, 2, n),
                 rng.uniform(0, 2, n), rng.uniform(0, 2, n))
-    theta, state = alpha.train(jnp.zeros(4), alpha.init_state(4), s, "kl")
-    ref_theta, ref_state = jnp.zeros(4), alpha.init_state(4)
+    theta, state = alpha.train(jnp.zeros(num_leaves), alpha.init_state(num_leaves), s, "kl")
+    ref_theta, ref_state = jnp.zeros(num_leaves), alpha.init_state(num_leaves)
+    step = jax.jit(alpha.step, static_argnames="loss")
     for i in range(n):
         one = jax.tree.map(lambda a: a[i:i + 1], s)
-        ref_theta, ref_state, _ = alpha.step(ref_theta, ref_state, one, "kl")
+        ref_theta, ref_state, _ = step(ref_theta, ref_state, one, loss="kl")
     np.testing.assert_allclose(np.asarray(theta), np.asarray(ref_theta), rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(np.asarray(state[0].count), np.asarray(ref_state[0].count))
     assert float(theta[1]) == 0.0 and np.all(np.asarray(theta)[[0, 2, 3]] != 0.0)

@@ -114,6 +114,47 @@ def test_spatial_box_closed_form_with_border_shift():
                                expect, atol=1e-6)
 
 
+def _leaf_quadrant_boxes(child, root):
+    """Host: ``{4 * node + q: (lower corner, side)}`` of the leaf quadrants below ``root``."""
+    boxes, stack = {}, [(root, 0.0, 0.0, 1.0)]
+    while stack:
+        node, u, v, size = stack.pop()
+        h = size / 2
+        for q in range(4):
+            lu, lv = u + (q & 1) * h, v + (q >> 1) * h
+            if child[node, q] >= 0:
+                stack.append((child[node, q], lu, lv, h))
+            else:
+                boxes[4 * node + q] = (lu, lv, h)
+    return boxes
+
+
+def test_directional_box_equals_brute_force_overlaps_on_a_mixed_tree():
+    """Every leaf quadrant of a tree with cells of side 1/4 to 1/128 gets Σ energy · overlap
+    area / footprint area, the overlaps computed on the host with v wrapping and u shifted
+    inside — whatever path the walk took (neighbours coarser, equal or finer)."""
+    tree = _mixed_dir_tree()
+    rng = np.random.default_rng(5)
+    n = 2000
+    w = dirs_at(_border_heavy(rng, n, 2))
+    energy = rng.uniform(0.5, 2.0, n)
+    out, _ = rec(tree, np.full((3, n), 0.5), w, energy, np.ones(n), df="box")
+    got = leaf_energy(out).reshape(-1)
+    child = np.asarray(tree.building.child)
+    boxes = _leaf_quadrant_boxes(child, int(tree.build_root[0]))
+    uv = np.asarray(directions.to_square(w), np.float64)
+    side = np.array([boxes[c][2] for c in host_cell(child, uv)])
+    fu = np.clip(uv[0] - side / 2, 0.0, 1.0 - side)
+    fv = uv[1] - side / 2
+    overlap = lambda a0, a1, b0, b1: np.maximum(0.0, np.minimum(a1, b1) - np.maximum(a0, b0))
+    expect = np.zeros_like(got)
+    for cell, (lu, lv, h) in boxes.items():
+        ov_v = sum(overlap(fv + k, fv + k + side, lv, lv + h) for k in (-1.0, 0.0, 1.0))
+        expect[cell] = np.sum(energy * overlap(fu, fu + side, lu, lu + h) * ov_v / side ** 2)
+    np.testing.assert_allclose(got, expect, rtol=1e-4, atol=1e-5 * energy.sum() / len(boxes))
+    assert np.sum(expect) == pytest.approx(np.sum(energy), rel=1e-9)
+
+
 # ---------------------------------------------------------------- stochastic == box in expectation
 def _border_heavy(rng, n, dim):
     """Points in [0, 1)^dim, half of them within 0.03 of a face."""

@@ -27,6 +27,9 @@ THETA_LIMIT = 20.0
 # Largest per-leaf gradient magnitude passed to Adam; beyond it the second moment would
 # overflow float32 (Adam's step hardly depends on the gradient's scale).
 MAX_GRADIENT = 1e15
+# Leaves trained side by side in one vectorised Adam step of `train` (a step costs about
+# the same per leaf at any width, so narrow groups waste least on leaves with few records).
+SLOTS = 32
 
 
 class SelectionSamples(NamedTuple):
@@ -155,25 +158,40 @@ def train(theta, state, samples: SelectionSamples, loss: str):
     """Train on a pass's records at the reference's cadence: one Adam step per record.
 
     The reference updates each leaf sequentially, record by record. Here the records are
-    grouped by leaf, and step j updates, in one vectorised step, every leaf with a j-th
-    usable record, so each leaf takes exactly as many steps as it has records (the steps
-    run for the largest count, which the S-tree's split rule keeps to a few thousand per
-    pass). What differs from the reference is only that a pass's directions were all drawn
-    with the α of the pass's start.
+    grouped by leaf and the leaves that have records are ordered by their count, busiest
+    first, and trained ``SLOTS`` at a time: step j of a group updates, in one vectorised
+    step, every leaf of the group with a j-th usable record, so each leaf takes exactly as
+    many steps as it has records, and a group runs for its busiest leaf's count (which the
+    S-tree's split rule keeps to a few thousand per pass). The work is thus about
+    SLOTS x (records of the busiest leaf of each group), not leaves x (largest count).
+    What differs from the reference is only that a pass's directions were all drawn with
+    the α of the pass's start.
     """
-    num_leaves = theta.shape[0]
+    num_leaves, num_records = theta.shape[0], samples.leaf.shape[0]
     ok = usable(samples)
     key = jnp.where(ok, samples.leaf, num_leaves)           # unusable records sort last
     order = _stable_order(key, num_leaves + 1)
     sorted_samples = jax.tree.map(lambda a: a[order], samples)
     counts = jax.ops.segment_sum(ok.astype(jnp.int32), samples.leaf, num_segments=num_leaves)
     starts = jnp.cumsum(counts) - counts
+    groups = -(-num_leaves // SLOTS)
+    busiest = jnp.pad(jnp.argsort(-counts, stable=True), (0, groups * SLOTS - num_leaves),
+                      constant_values=num_leaves)           # padding lanes: no leaf
+    get = lambda a, leaves: a.at[leaves].get(mode="fill", fill_value=0)
 
-    def one(j, carry):
+    def group(g, carry):
         theta, state = carry
-        index = jnp.minimum(starts + j, samples.leaf.shape[0] - 1)
-        batch = jax.tree.map(lambda a: a[index], sorted_samples)
-        batch = batch._replace(weight=jnp.where(j < counts, batch.weight, 0.0))
-        return _step_per_leaf(theta, state, batch, loss)
+        leaves = jax.lax.dynamic_slice_in_dim(busiest, g * SLOTS, SLOTS)
+        count, start = get(counts, leaves), get(starts, leaves)
 
-    return jax.lax.fori_loop(0, jnp.max(counts), one, (theta, state))
+        def one(j, carry):
+            index = jnp.minimum(start + j, num_records - 1)
+            batch = jax.tree.map(lambda a: a[index], sorted_samples)
+            batch = batch._replace(weight=jnp.where(j < count, batch.weight, 0.0))
+            return _step_per_leaf(*carry, batch, loss)
+
+        local = jax.lax.fori_loop(0, count[0], one, jax.tree.map(lambda a: get(a, leaves), (theta, state)))
+        return jax.tree.map(lambda a, b: a.at[leaves].set(b, mode="drop"), (theta, state), local)
+
+    trained_leaves = jnp.sum(counts > 0)
+    return jax.lax.fori_loop(0, (trained_leaves + SLOTS - 1) // SLOTS, group, (theta, state))

@@ -19,18 +19,21 @@ than the domain), and it wraps periodically in v (φ). The reference instead dro
 of a box footprint outside the cube or square, and clamps a jittered point into the cube.
 
 Cost with fixed shapes. ``nearest`` and ``stochastic`` are one or two fixed-shape descents
-(while loops over depth). ``box`` first descends to the deepest node that contains the
-whole footprint, then walks that subtree depth first, stacklessly (child pointers down,
-parent pointers up), as a ``lax.while_loop`` over the whole batch. Directionally one step
-enters a node (splatting at once into all its overlapped leaf quadrants) or leaves it; a
-quadrant that the footprint covers wholly gets its energy as one sum, which holds for the
-quadrant's whole subtree (spread uniformly over it: `refine.push_down`, before the build),
-so the walk enters only the nodes the footprint's border crosses: a record takes
-2 x (such nodes) - 1 steps however finely the covered part is refined. Spatially one step visits a
-node (splatting into it if it is an overlapped leaf) or climbs one level. The loop runs for
-the largest step count in the batch, each step O(N) work; a footprint overlaps at most the
-nodes of its tree, so the walk always ends. A spatial step that reaches a leaf runs the
-directional filter for the whole batch (masked), so ``box``/``box`` costs about the product.
+(while loops over depth). Directional ``box``: the footprint is as large as the leaf
+quadrant at ω, so it overlaps at most a 2 x 2 block of cells of that side; one descent per
+cell (bounded by the depth) ends in a leaf quadrant at least as large as the cell, which
+takes its overlap at once, or in the cell itself refined further. Only those, partly
+covered, are walked: depth first and stacklessly (child pointers down, parent pointers up),
+a ``lax.while_loop`` over the packed walk lanes. A walk step enters a node (splatting at
+once into all its overlapped leaf quadrants) or leaves it; a quadrant that the footprint
+covers wholly gets its energy as one sum, which holds for the quadrant's whole subtree
+(spread uniformly over it: `refine.push_down`, before the build), so the walk enters only
+the nodes the footprint's border crosses. Spatial ``box`` first descends to the deepest node
+that contains the whole footprint and walks its subtree the same way; one step visits a
+node (splatting into it if it is an overlapped leaf) or climbs one level, and a step that
+reaches a leaf runs the directional filter for the whole batch (masked), so ``box``/``box``
+costs about the product. Each loop runs for the largest step count of its lanes, each step
+O(lanes) work; a footprint overlaps at most the nodes of its tree, so the walks always end.
 Weight is recorded for every record in one pass; energy only for the records that carry some,
 packed first and walked ``CHUNK`` at a time (the chunks without any are skipped), so records
 of paths that found no light cost one leaf lookup, and a long walk holds up only its chunk.
@@ -44,6 +47,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import vecmath
 from ..errors import JaxppgError
@@ -52,6 +56,9 @@ from .sdtree import leaf_of, quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
 CHUNK = 1 << 12   # records per chunk of an energy splat
+WALK_CHUNK = 1 << 10  # cells per chunk of directional box-filter walks
+# lower-corner offsets of the four quadrants (u bit, v bit), in units of the quadrant side
+_QUADRANT_BITS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
 
 
 def _overlap(a0, a1, b0, b1):
@@ -80,7 +87,8 @@ def _dir_leaf(pool, root, uv):
 
 
 def _add_quadrant(sums, node, q, energy, active):
-    """Scatter-add ``energy`` into ``sums[node, q]`` where ``active`` (others dropped)."""
+    """Scatter-add ``energy`` into ``sums[node, q]`` where ``active`` (others dropped; all
+    four broadcast to one shape)."""
     node = jnp.where(active, node, sums.shape[0])
     return sums.at[node, q].add(jnp.where(active, energy, 0.0), mode="drop")
 
@@ -91,41 +99,48 @@ def _dir_footprint(uv, size):
     return jnp.stack([fu, uv[1] - 0.5 * size])
 
 
-def _dir_box(pool, root, uv, energy, active):
-    """Exact box filter in the square: stackless depth-first walk of the overlapped nodes."""
-    n = root.shape[0]
-    _, _, s = _dir_leaf(pool, root, uv)
-    f = _dir_footprint(uv, s)
-    inv_area = 1.0 / (s * s)
-    bits = jnp.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], jnp.float32)   # [2, 4]
+def _dir_cells(pool, root, f, s):
+    """The 2 x 2 block of cells of side ``s`` (the footprint's own level) that the footprint
+    ``[f, f + s]²`` can overlap, as ``[4, N]`` lanes: the overlap area, and the deepest node
+    quadrant containing the cell — ``(node, q, lower corner, child)``: a leaf quadrant as
+    large as the cell or larger (``child < 0``), or the cell itself, refined (``child ≥ 0``)."""
+    cell = jnp.floor(f / s)[:, None, :] + _QUADRANT_BITS[:, :, None]     # [2, 4, N], exact
+    lo = cell * s
+    area = _overlap(f[0], f[0] + s, lo[0], lo[0] + s) * _overlap(f[1], f[1] + s, lo[1], lo[1] + s)
+    centre = jnp.stack([lo[0], lo[1] - jnp.floor(lo[1])]) + 0.5 * s    # v wrapped into [0, 1)
+    flat = lambda a: a.reshape(*a.shape[:-2], -1)
+    centre, root4, s4 = flat(centre), jnp.tile(root, 4), jnp.tile(s, 4)
 
-    # deepest node whose region contains the (non-wrapping) footprint
-    def cond0(st):
-        return jnp.any(st[3])
-
-    def body0(st):
-        node, lo, size, go = st
+    def quadrant_at(node, nlo, size):
         h = 0.5 * size
-        rel = jnp.where(uv - lo >= h, 1.0, 0.0)
+        rel = jnp.where(centre - nlo >= h, 1.0, 0.0)
         q = (rel[0] + 2 * rel[1]).astype(jnp.int32)
-        qlo = lo + rel * h
-        inside = jnp.all((f >= qlo) & (f + s <= qlo + h), axis=0)
-        ch = pool.child[node, q]
-        go = go & inside & (ch >= 0)
-        return (jnp.where(go, ch, node), jnp.where(go, qlo, lo), jnp.where(go, h, size), go)
+        return q, nlo + rel * h, h, pool.child[node, q]
 
-    start, lo, size, _ = jax.lax.while_loop(
-        cond0, body0, (root, jnp.zeros((2, n), jnp.float32), jnp.ones(n, jnp.float32), active))
+    def body(st):
+        node, nlo, size, _ = st
+        q, qlo, h, ch = quadrant_at(node, nlo, size)
+        go = (ch >= 0) & (h > s4)
+        return (jnp.where(go, ch, node), jnp.where(go, qlo, nlo), jnp.where(go, h, size), jnp.any(go))
 
-    # One step per node entered or left. Entering a node splats into all its overlapped leaf
-    # quadrants and all its wholly covered inner quadrants at once (the latter hold it for
-    # their subtree, see `refine.push_down`); then the walk descends into the first partly
-    # overlapped child node at a slot >= `slot`, or leaves the node (to the parent, resuming
-    # after this node's slot).
-    # state: node, its lower corner and side, next slot to consider, entered?, done
-    def cond(st):
-        return jnp.any(~st[6])
+    init = (root4, jnp.zeros_like(centre), jnp.ones_like(s4), jnp.bool_(True))
+    node, nlo, size, _ = jax.lax.while_loop(lambda st: st[3], body, init)
+    q, qlo, _, ch = quadrant_at(node, nlo, size)
+    return area, node.reshape(4, -1), q.reshape(4, -1), qlo.reshape(2, 4, -1), ch.reshape(4, -1)
 
+
+def _dir_walk(pool, start, lo, size, f, s, energy, active):
+    """Splat the part of the footprint ``[f, f + s]²`` (wrapping in v) inside the subtree of
+    node ``start`` (lower corner ``lo``, side ``size``): a stackless depth-first walk that
+    enters only the nodes the footprint partly overlaps, one step per node entered or left.
+    Entering a node splats into all its overlapped leaf quadrants and all its wholly covered
+    inner quadrants at once (the latter hold it for their subtree, see `refine.push_down`);
+    then the walk descends into the first partly overlapped child node at a slot >= `slot`,
+    or leaves the node (to the parent, resuming after this node's slot)."""
+    inv_area = 1.0 / (s * s)
+    bits = _QUADRANT_BITS
+
+    # state: sums, node, its lower corner and side, next slot to consider, entered?, done
     def body(st):
         sums, node, lo, size, slot, entered, done = st
         h = 0.5 * size
@@ -138,9 +153,7 @@ def _dir_box(pool, root, uv, energy, active):
         ch = pool.child[node].T                                     # [4, N]
         covered = (ov_u >= h) & (ov_v >= h)         # exact: corners and sides are dyadic
         emit = (~done & ~entered)[None, :] & (ov > 0) & ((ch < 0) | covered)
-        tgt = jnp.where(emit, node[None, :], sums.shape[0])
-        sums = sums.at[tgt, jnp.arange(4)[:, None]].add(
-            jnp.where(emit, energy * ov * inv_area, 0.0), mode="drop")
+        sums = _add_quadrant(sums, node[None, :], jnp.arange(4)[:, None], energy * ov * inv_area, emit)
         cand = (ov > 0) & (ch >= 0) & ~covered & (jnp.arange(4)[:, None] >= slot[None, :])
         has = jnp.any(cand, axis=0) & ~done
         j = jnp.argmax(cand, axis=0).astype(jnp.int32)
@@ -159,8 +172,40 @@ def _dir_box(pool, root, uv, energy, active):
         entered_n = jnp.where(has, False, entered | rise)
         return sums, node_n, lo_n, size_n, slot_n, entered_n, done | finish
 
+    n = start.shape[0]
     init = (pool.sums, start, lo, size, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool), ~active)
-    return pool._replace(sums=jax.lax.while_loop(cond, body, init)[0])
+    return pool._replace(sums=jax.lax.while_loop(lambda st: jnp.any(~st[6]), body, init)[0])
+
+
+def _dir_box(pool, root, uv, energy, active):
+    """Exact box filter in the square. The footprint has the side s of the leaf quadrant at
+    ``uv``, so it overlaps at most a 2 x 2 block of cells of side s. One bounded descent per
+    cell finds the quadrant holding it: a leaf quadrant (or the cell, wholly covered) gets
+    the overlap at once; only a cell refined below its level and partly covered needs a walk
+    of its subtree (`_dir_walk`). These are packed and walked ``WALK_CHUNK`` at a time, so a
+    walk's length is set by how much finer the neighbouring cells are, not by the depth."""
+    _, _, s = _dir_leaf(pool, root, uv)
+    f = _dir_footprint(uv, s)
+    area, node, q, qlo, ch = _dir_cells(pool, root, f, s)
+    covered = area >= s * s
+    sums = _add_quadrant(pool.sums, node, q, energy * area / (s * s),
+                         active & (area > 0) & ((ch < 0) | covered))
+    walk = (active & (area > 0) & (ch >= 0) & ~covered).reshape(-1)    # [4N] cell lanes
+    n4 = walk.shape[0]
+    size = min(WALK_CHUNK, n4)
+    perm = vecmath.live_first(walk)
+    perm = jnp.pad(perm, (0, (-n4) % size))
+    record = perm % root.shape[0]
+    start, lo = ch.reshape(-1), qlo.reshape(2, -1)
+    count = jnp.sum(walk, dtype=jnp.int32)
+
+    def chunk(c, pool):
+        lanes = jax.lax.dynamic_slice_in_dim(perm, c * size, size)
+        rec = jax.lax.dynamic_slice_in_dim(record, c * size, size)
+        live = c * size + jnp.arange(size, dtype=jnp.int32) < count
+        return _dir_walk(pool, start[lanes], lo[:, lanes], s[rec], f[:, rec], s[rec], energy[rec], live)
+
+    return jax.lax.fori_loop(0, (count + size - 1) // size, chunk, pool._replace(sums=sums))
 
 
 def _dir_record(pool, root, uv, energy, active, directional_filter, key):
