@@ -202,8 +202,11 @@ def test_train_steps_each_leaf_once_per_usable_record():
     assert float(theta[1]) == 0.0 and float(theta[0]) < 0 and float(theta[3]) < 0
 
 
-@pytest.mark.parametrize("num_leaves,n", [(4, 11), (3 * alpha.SLOTS + 5, 400)])  # one group, several
-def test_train_equals_one_step_per_record_in_record_order(num_leaves, n):
+@pytest.mark.parametrize("num_leaves,n,sliced", [(4, 11, False), (3 * alpha.SLOTS + 5, 400, False),
+                                                (3 * alpha.SLOTS + 5, 400, True)])   # one group, several
+def test_train_equals_one_step_per_record_in_record_order(num_leaves, n, sliced, monkeypatch):
+    if sliced:
+        monkeypatch.setattr(alpha, "TRAIN_SLICE", 64)      # 7 slices trained in turn
     rng = np.random.default_rng(7)
     leaf = np.concatenate([[0, 2, 2, 0, 2, 3, 3, 0, 2, 3, 0], rng.integers(2, num_leaves, n - 11)])
     s = samples(leaf, rng.uniform(0.5, 2, n), rng.uniform(0, 3, n), rng.uniform(0.1, 2, n),

@@ -24,16 +24,18 @@ def test_credit_goes_to_each_paths_own_slot():
     rec = records.empty(3, 5)
     contribution = jnp.arange(15, dtype=jnp.float32).reshape(3, 5) + 1.0
     before = jnp.asarray([0, 3, 1, 1, 2], jnp.int32)
-    credit = np.asarray(records.credit(rec, before, contribution).credit)
+    path = jnp.asarray([3, 0, 4, 1, 2], jnp.int32)           # lane l holds path path[l]
+    credit = np.asarray(records.credit(rec, before, contribution, path).credit)
     expected = np.zeros((4, 3, 5), np.float32)
-    expected[np.asarray(before), :, np.arange(5)] = np.asarray(contribution).T
+    expected[np.asarray(before), :, np.asarray(path)] = np.asarray(contribution).T
     np.testing.assert_array_equal(credit, expected)
     # a scalar index credits every path at that slot
-    np.testing.assert_array_equal(np.asarray(records.credit(rec, jnp.int32(2), contribution).credit)[2],
-                                  np.asarray(contribution))
+    np.testing.assert_array_equal(
+        np.asarray(records.credit(rec, jnp.int32(2), contribution, jnp.arange(5)).credit)[2],
+        np.asarray(contribution))
 
 
-def _furnace_records(tmp_path, nee, guided, spp=64, seed=1):
+def _furnace_records(tmp_path, nee, guided, spp=64, seed=1, raw=False):
     scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, max_depth=str(MAX_DEPTH))
     settings = path_settings(scene, nee)._replace(record_vertices=MAX_DEPTH - 1)
     config = sdtree.SDTreeConfig(spatial_capacity=15, dir_capacity=64)
@@ -46,6 +48,8 @@ def _furnace_records(tmp_path, nee, guided, spp=64, seed=1):
     o, d = generate_rays(scene.arrays.camera, scene.width, scene.height, pixel,
                          jax.random.uniform(key, (2, n)))
     _, _, rec = trace(scene.arrays, settings, key, o, d, guide)
+    if raw:
+        return rec
     data = records.training_data(rec, 1.0)
     k = MAX_DEPTH - 1
     radiance = np.asarray(data.irradiance * rec.pdf.reshape(-1)).reshape(k, n)
@@ -84,3 +88,30 @@ def test_furnace_records_are_unbiased(tmp_path, nee, guided):
         # precise enough to see a 3 % error, and within 5 standard errors
         assert standard_error < 0.006 * expected, (i, standard_error)
         assert abs(values.mean() - expected) < 5 * standard_error, (i, values.mean(), expected)
+
+
+def test_compacted_wavefront_keeps_every_paths_records(tmp_path, monkeypatch):
+    """With paths moved between lanes after every bounce (compaction in chunks), each path's
+    vertex records and their local radiance are those of the wavefront that never moves them."""
+    from jaxppg.render import path as path_module
+
+    def per_path(rec):
+        data = records.training_data(rec, 1.0)
+        k, n = rec.valid.shape
+        valid = np.asarray(rec.valid).reshape(-1)
+        key = (np.arange(k)[:, None] * n + np.asarray(rec.path)).reshape(-1)[valid]
+        order = np.argsort(key)
+        fields = [data.irradiance, data.weight, data.selection.product, data.position[0],
+                  data.direction[2], rec.pdf.reshape(-1)]
+        return key[order], [np.asarray(f)[valid][order] for f in fields]
+
+    args = dict(nee="always", guided=True, spp=8)
+    whole = _furnace_records(tmp_path, **args, raw=True)
+    monkeypatch.setattr(path_module, "CHUNK", 512)          # 1536 paths: 3 chunks of lanes
+    compacted = _furnace_records(tmp_path, **args, raw=True)
+    assert not np.array_equal(np.asarray(compacted.path), np.asarray(whole.path))   # it moved them
+    key_w, values_w = per_path(whole)
+    key_c, values_c = per_path(compacted)
+    np.testing.assert_array_equal(key_c, key_w)
+    for a, b in zip(values_c, values_w):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=0)

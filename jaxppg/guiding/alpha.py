@@ -30,6 +30,7 @@ MAX_GRADIENT = 1e15
 # Leaves trained side by side in one vectorised Adam step of `train` (a step costs about
 # the same per leaf at any width, so narrow groups waste least on leaves with few records).
 SLOTS = 32
+TRAIN_SLICE = 1 << 17   # records sorted by leaf at once in `train`
 
 
 class SelectionSamples(NamedTuple):
@@ -155,7 +156,7 @@ def _stable_order(key, num_keys: int):
 
 
 def train(theta, state, samples: SelectionSamples, loss: str):
-    """Train on a pass's records at the reference's cadence: one Adam step per record.
+    """Train on a batch's records at the reference's cadence: one Adam step per record.
 
     The reference updates each leaf sequentially, record by record. Here the records are
     grouped by leaf and the leaves that have records are ordered by their count, busiest
@@ -164,14 +165,28 @@ def train(theta, state, samples: SelectionSamples, loss: str):
     many steps as it has records, and a group runs for its busiest leaf's count (which the
     S-tree's split rule keeps to a few thousand per pass). The work is thus about
     SLOTS x (records of the busiest leaf of each group), not leaves x (largest count).
-    What differs from the reference is only that a pass's directions were all drawn with
-    the α of the pass's start.
+    What differs from the reference is only that a batch's directions were all drawn with
+    the α of the batch's start. More than ``TRAIN_SLICE`` records are trained slice after
+    slice (sorting them all at once costs more than proportionally on the CPU).
     """
+    n = samples.leaf.shape[0]
+    if n <= TRAIN_SLICE:
+        return _train_slice(theta, state, samples, loss)
+    slices = -(-n // TRAIN_SLICE)
+    padded = jax.tree.map(lambda a: jnp.pad(a, (0, slices * TRAIN_SLICE - n)).reshape(slices, -1), samples)
+    step = lambda carry, part: (_train_slice(*carry, part, loss), None)
+    return jax.lax.scan(step, (theta, state), padded)[0]
+
+
+def _train_slice(theta, state, samples: SelectionSamples, loss: str):
+    """`train` on records sorted at once."""
     num_leaves, num_records = theta.shape[0], samples.leaf.shape[0]
     ok = usable(samples)
     key = jnp.where(ok, samples.leaf, num_leaves)           # unusable records sort last
     order = _stable_order(key, num_leaves + 1)
-    sorted_samples = jax.tree.map(lambda a: a[order], samples)
+    # the float fields as one [5, N] table: XLA on CPU copies separate large loop-invariant
+    # arrays into the loop below on every step (measured 5x slower per step)
+    table = jnp.stack([a for a in samples[1:]])[:, order]
     counts = jax.ops.segment_sum(ok.astype(jnp.int32), samples.leaf, num_segments=num_leaves)
     starts = jnp.cumsum(counts) - counts
     groups = -(-num_leaves // SLOTS)
@@ -186,7 +201,7 @@ def train(theta, state, samples: SelectionSamples, loss: str):
 
         def one(j, carry):
             index = jnp.minimum(start + j, num_records - 1)
-            batch = jax.tree.map(lambda a: a[index], sorted_samples)
+            batch = SelectionSamples(leaves, *table[:, index])
             batch = batch._replace(weight=jnp.where(j < count, batch.weight, 0.0))
             return _step_per_leaf(*carry, batch, loss)
 

@@ -2,10 +2,10 @@
 
 Per iteration k: refine the SD-tree (split rule and D-tree rebuild), render 2^k passes of
 `sppPerPass` samples per pixel, then build (the building trees become the sampling trees).
-A learning pass is one compiled call (`learning_pass`) that traces the paths with guided
-sampling, splats their vertex records into the building trees and trains α. The final
-iteration learns nothing, so its passes are traced several at a time (`final_passes`, up to
-`MAX_PATHS_PER_LAUNCH` paths) as one compacted wavefront without records. Iteration 0
+Passes are traced several at a time, as one compacted wavefront per compiled call
+(`render_passes`): in a learning iteration up to `MAX_LEARNING_PATHS` paths, whose vertex
+records are splatted into the building trees and train α after the batch; the final
+iteration learns nothing and traces up to `MAX_PATHS_PER_LAUNCH` paths without records. Iteration 0
 samples the BSDF alone. The final image combines the iterations' images (`combine`), with
 each iteration's variance estimate and weight in the stats. Compilation (of both pass
 functions, refine and build) is timed apart from rendering.
@@ -33,6 +33,9 @@ from .parameters import REFERENCE_NAMES, GuidingParameters
 from .records import training_data
 
 KICKSTART_SPP = 128
+# Paths traced per call of a learning iteration: its passes then share one α update (a few
+# spp at the bundled scenes' size); the final iteration's batches are `MAX_PATHS_PER_LAUNCH`.
+MAX_LEARNING_PATHS = 1 << 17
 UNBOUNDED_RECORDED_VERTICES = 16
 
 
@@ -74,77 +77,64 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
     return trace(arrays, settings, k_trace, origin, direction, guide, live)
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3, 4))
-def learning_pass(arrays, settings: PathSettings, params: GuidingParameters, width, height,
-                  tree, film, key, built, nee_on, record_weight):
-    """One pass of a learning iteration: sppPerPass paths per pixel traced with the guide,
-    recorded into the building trees, and used to train α. Returns the new tree and film,
-    the pass's `Tally` and the number of records rejected."""
-    k_trace, k_splat = jax.random.split(key)
-    radiance, tally, rec = _trace_guided(arrays, settings, params, width, height,
-                                         params.spp_per_pass, tree, k_trace, built, nee_on)
-    tree, rejected = _train(tree, training_data(rec, record_weight), k_splat, built, params)
-    return tree, film_ops.accumulate(film, radiance), tally, rejected
-
-
 @partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
-def final_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
-                 tree, film, key, count, built, nee_on):
-    """The first ``count`` (≤ ``passes``, traced) passes of a batch of the final iteration,
-    traced as one compacted wavefront without vertex records. Returns the film and `Tally`."""
+def render_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
+                  tree, film, key, count, built, nee_on, record_weight):
+    """The first ``count`` (≤ ``passes``, traced) passes of a batch, sppPerPass paths per
+    pixel each, traced with the guide as one compacted wavefront. In a learning iteration
+    (``settings.record_vertices > 0``) their vertex records are splatted into the building
+    trees and train α. Returns the tree, the film, the batch's `Tally` and the number of
+    records rejected."""
     m = params.spp_per_pass
-    radiance, tally, _ = _trace_guided(arrays, settings._replace(record_vertices=0), params, width,
-                                       height, passes * m, tree, key, built, nee_on,
-                                       live=count * m * width * height)
-    return film_ops.accumulate(film, radiance, count * m), tally
+    k_trace, k_splat = jax.random.split(key)
+    radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
+                                         k_trace, built, nee_on, live=count * m * width * height)
+    rejected = jnp.int32(0)
+    if rec is not None:
+        tree, rejected = _train(tree, training_data(rec, record_weight), k_splat, built, params)
+    return tree, film_ops.accumulate(film, radiance, count * m), tally, rejected
 
 
-def _final_batch(num_pixels, spp_per_pass, final_passes_planned=None):
-    """Passes traced per call in the final iteration: as many as fit `MAX_PATHS_PER_LAUNCH`
-    paths, and no more than the plan's final iteration has."""
-    cap = max(1, MAX_PATHS_PER_LAUNCH // (num_pixels * spp_per_pass))
-    return cap if final_passes_planned is None else max(1, min(cap, final_passes_planned))
+def _batch_size(num_pixels, spp_per_pass, max_paths, planned=None):
+    """Passes traced per call: as many as fit ``max_paths`` paths, and no more than
+    ``planned`` (the passes of the iterations that use this batch size) when known."""
+    cap = max(1, max_paths // (num_pixels * spp_per_pass))
+    return cap if planned is None else max(1, min(cap, planned))
 
 
 class _Compiled:
-    """A render's compiled functions: the two pass functions, compiled when first needed,
-    and refine and build; the seconds spent compiling are kept apart from render time."""
+    """A render's compiled functions: `render_passes` for the learning and for the final
+    iteration, compiled when first needed, and refine and build; the seconds spent
+    compiling are kept apart from render time."""
 
-    def __init__(self, scene, settings, params, tree, film, root, final_size):
-        self.static = (settings, params, scene.width, scene.height)
-        self.example = (scene.arrays, tree, film, root)
-        self.final_size = final_size
+    def __init__(self, scene, settings, params, tree, film, root, learning_size, final_size):
+        self.scene, self.settings, self.params = scene, settings, params
+        self.example = (tree, film, root)
+        self.size = {True: learning_size, False: final_size}
         self.seconds = 0.0
-        self._learning = self._final = None
+        self._passes = {}
 
-    def _compile(self, fn, *args):
-        t0 = time.perf_counter()
-        compiled = fn.lower(*args).compile()
-        self.seconds += time.perf_counter() - t0
-        return compiled
-
-    def refinement(self, params: GuidingParameters):
+    def refinement(self):
         """Compile refine and build (jitted, cached by JAX) on a refinement of the empty tree."""
         t0 = time.perf_counter()
-        tree = self.example[1]
-        refined, _ = refine.refine(tree, 0, params.spp_per_pass, params.s_tree_threshold,
+        params = self.params
+        refined, _ = refine.refine(self.example[0], 0, params.spp_per_pass, params.s_tree_threshold,
                                    params.d_tree_threshold)
         jax.block_until_ready(refine.build(refined))
         self.seconds += time.perf_counter() - t0
 
-    def learning(self):
-        if self._learning is None:
-            arrays, tree, film, root = self.example
-            self._learning = self._compile(learning_pass, arrays, *self.static, tree, film, root,
-                                           jnp.asarray(False), jnp.asarray(False), jnp.float32(1.0))
-        return self._learning
-
-    def final(self):
-        if self._final is None:
-            arrays, tree, film, root = self.example
-            self._final = self._compile(final_passes, arrays, *self.static, self.final_size, tree,
-                                        film, root, jnp.int32(1), jnp.asarray(False), jnp.asarray(False))
-        return self._final
+    def passes(self, learning: bool):
+        """`render_passes` of a learning (vertex records kept) or the final iteration."""
+        if learning not in self._passes:
+            t0 = time.perf_counter()
+            settings = self.settings if learning else self.settings._replace(record_vertices=0)
+            scene, (tree, film, root) = self.scene, self.example
+            self._passes[learning] = render_passes.lower(
+                scene.arrays, settings, self.params, scene.width, scene.height, self.size[learning],
+                tree, film, root, jnp.int32(1), jnp.asarray(False), jnp.asarray(False),
+                jnp.float32(1.0)).compile()
+            self.seconds += time.perf_counter() - t0
+        return self._passes[learning]
 
 
 def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
@@ -179,15 +169,19 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
     total_passes = None if plan is None else sum(plan)
     compiled = _Compiled(scene, settings, params, tree, film, root,
-                         _final_batch(width * height, m, None if plan is None else plan[-1]))
-    compiled.refinement(params)
+                         _batch_size(width * height, m, MAX_LEARNING_PATHS,
+                                     None if plan is None else max(plan[:-1], default=1)),
+                         _batch_size(width * height, m, MAX_PATHS_PER_LAUNCH,
+                                     None if plan is None else plan[-1]))
+    compiled.refinement()
     if plan is None or len(plan) > 1:
-        compiled.learning()
+        compiled.passes(learning=True)
     bar = progress if progress is not None else Progress(None if plan is None else total_passes * m, seconds)
     images, image_variances, spps, variances, iterations = [], [], [], [], []
-    done_passes, rays, rejected, k = 0, 0, 0, 0
+    done_passes, rays, rejected, k = 0, 0, jnp.int32(0), 0
     t_start, compiled_before = time.perf_counter(), compiled.seconds
     elapsed = lambda: time.perf_counter() - t_start - (compiled.seconds - compiled_before)
+    kickstart_passes = KICKSTART_SPP // m if nee == "kickstart" else 0
     while True:
         if plan is not None:
             passes, final = plan[k], k == len(plan) - 1
@@ -209,20 +203,20 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             return p < passes
 
         while more():
-            nee_on = nee == "always" or (nee == "kickstart" and (done_passes + 1) * m <= KICKSTART_SPP)
-            key = jax.random.fold_in(root, done_passes)
-            if final:
-                step = compiled.final_size if plan is None else min(compiled.final_size, passes - p)
-                film, tally = compiled.final()(scene.arrays, tree, film, key, jnp.int32(step),
-                                               built, jnp.asarray(nee_on))
-                if plan is None or bar.enabled:
-                    film.samples.block_until_ready()   # the time check needs the work done
-            else:
-                step = 1
-                record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
-                tree, film, tally, rej = compiled.learning()(
-                    scene.arrays, tree, film, key, built, jnp.asarray(nee_on), jnp.float32(record_weight))
-                rejected += int(rej)
+            # a batch's passes share NEE on/off (kickstart) and, learning, the α they sample with
+            nee_on = nee == "always" or done_passes < kickstart_passes
+            step = compiled.size[not final]
+            if plan is not None or not final:
+                step = min(step, passes - p)
+            if 0 < kickstart_passes - done_passes:
+                step = min(step, kickstart_passes - done_passes)
+            record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
+            tree, film, tally, rej = compiled.passes(not final)(
+                scene.arrays, tree, film, jax.random.fold_in(root, done_passes), jnp.int32(step),
+                built, jnp.asarray(nee_on), jnp.float32(record_weight))
+            if final and (plan is None or bar.enabled):
+                film.samples.block_until_ready()   # the time check needs the work done
+            rejected = rejected + rej
             tallies.append(tally)
             p += step
             done_passes += step
@@ -260,7 +254,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         it["weight"] = float(w)
     stats = run_stats(scene, "ppg", settings, done_passes * m, compiled.seconds, render_seconds,
                       nee, seed, rays)
-    stats.update(rejected_records=rejected, iterations=iterations,
+    stats.update(rejected_records=int(rejected), iterations=iterations,
                  parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
     as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, width, height)), posinf=0.0)
     return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=tree)

@@ -1,11 +1,14 @@
 """Per-path vertex records for training the SD-tree and α (PPG-SPEC §4).
 
-A pass keeps, for the first K vertices of each of its N paths, ``[K, N]`` arrays of what the
-vertex knew when it sampled its continuation direction ω: position, ω, the throughput
-*after* the vertex (β·f·cos/p_final), f·cos, p_final, p_bsdf, p_guide, its leaf, and whether
-the lobe was a delta. Every radiance contribution c found later along the path is credited to
-the vertices before it: ``credit[e] += c`` means "for vertices with index < e", and the
-radiance arriving after vertex i is the exclusive reverse cumulative sum Σ_{e > i} credit[e].
+A pass keeps, for the first K vertices of each of its paths, ``[K, N]`` arrays (N lanes) of
+what the vertex knew when it sampled its continuation direction ω: position, ω, the
+throughput *after* the vertex (β·f·cos/p_final), f·cos, p_final, p_bsdf, p_guide, its leaf,
+whether the lobe was a delta, and which path it belongs to. Row i is in the lane order of
+bounce i (a compacted wavefront moves paths between lanes), ``path[i]`` says whose vertex
+each lane holds. Every radiance contribution c found later along a path is credited to the
+vertices before it, in path order: ``credit[e, :, path] += c`` means "for that path's
+vertices with index < e", and the radiance arriving after vertex i is the exclusive reverse
+cumulative sum Σ_{e > i} credit[e].
 NEE at vertex j credits vertices < j; an emitter hit by ω_{j−1} credits vertices < j, or,
 when it was MIS-weighted against NEE, vertices < j − 1 (vertex j − 1's own emitter hit is left
 out, as the reference does: NEE covers it).
@@ -17,6 +20,7 @@ the reference's ``product``).
 """
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .. import vecmath
@@ -37,7 +41,8 @@ class VertexRecords(NamedTuple):
     leaf: jnp.ndarray        # [K, N] int32
     delta: jnp.ndarray       # [K, N] bool
     valid: jnp.ndarray       # [K, N] bool: the vertex exists
-    credit: jnp.ndarray      # [K + 1, 3, N] contributions for the vertices before index e
+    path: jnp.ndarray        # [K, N] int32 path of the lane's vertex
+    credit: jnp.ndarray      # [K + 1, 3, N] per path: contributions for its vertices before e
 
 
 def empty(max_vertices: int, n: int) -> VertexRecords:
@@ -46,33 +51,38 @@ def empty(max_vertices: int, n: int) -> VertexRecords:
     z = jnp.zeros((k, n), jnp.float32)
     return VertexRecords(position=z3, direction=z3, throughput=z3, f_cos=z3, pdf=z, p_bsdf=z,
                          p_guide=z, leaf=jnp.zeros((k, n), jnp.int32), delta=jnp.zeros((k, n), bool),
-                         valid=jnp.zeros((k, n), bool), credit=jnp.zeros((k + 1, 3, n), jnp.float32))
+                         valid=jnp.zeros((k, n), bool), path=jnp.zeros((k, n), jnp.int32),
+                         credit=jnp.zeros((k + 1, 3, n), jnp.float32))
 
 
-def write_vertex(rec: VertexRecords, index, active, position, sample, throughput) -> VertexRecords:
-    """Store vertex ``index`` (a traced scalar; ignored when ≥ K) of the active paths."""
+def write_vertex(rec: VertexRecords, index, offset, path, active, position, sample,
+                 throughput) -> VertexRecords:
+    """Store vertex ``index`` (a traced scalar; ignored when ≥ K) of the active lanes
+    ``offset, offset + 1, …`` (holding paths ``path``)."""
     k = rec.pdf.shape[0]
     slot = jnp.minimum(index, k - 1)
     keep = active & (index < k)
 
     def put(arr, value):
-        old = arr[slot]
+        old = jax.lax.dynamic_slice_in_dim(arr[slot], offset, keep.shape[0], axis=-1)
         mask = keep.reshape((1,) * (old.ndim - 1) + keep.shape) if old.ndim > 1 else keep
-        return arr.at[slot].set(jnp.where(mask, value, old))
+        return arr.at[slot].set(jax.lax.dynamic_update_slice_in_dim(
+            arr[slot], jnp.where(mask, value, old), offset, axis=-1))
 
     return rec._replace(position=put(rec.position, position), direction=put(rec.direction, sample.direction),
                         throughput=put(rec.throughput, throughput), f_cos=put(rec.f_cos, sample.f_cos),
                         pdf=put(rec.pdf, sample.pdf), p_bsdf=put(rec.p_bsdf, sample.p_bsdf),
                         p_guide=put(rec.p_guide, sample.p_guide), leaf=put(rec.leaf, sample.leaf),
-                        delta=put(rec.delta, sample.delta), valid=put(rec.valid, True))
+                        delta=put(rec.delta, sample.delta), valid=put(rec.valid, True),
+                        path=put(rec.path, path))
 
 
-def credit(rec: VertexRecords, before, contribution) -> VertexRecords:
-    """Credit ``contribution [3, N]`` to the vertices with index < ``before`` (≥ 0; a traced
-    scalar or one index per path ``[N]``): path n's contribution goes to its own slot only."""
-    slot = jnp.clip(jnp.broadcast_to(before, contribution.shape[1:]), 0, rec.credit.shape[0] - 1)
-    at_slot = jnp.arange(rec.credit.shape[0])[:, None, None] == slot[None, None, :]
-    return rec._replace(credit=rec.credit + jnp.where(at_slot, contribution[None], 0.0))
+def credit(rec: VertexRecords, before, contribution, path) -> VertexRecords:
+    """Credit ``contribution [3, n]`` of paths ``path [n]`` to their vertices with index <
+    ``before`` (≥ 0; a traced scalar or one index per lane ``[n]``)."""
+    slot = jnp.clip(jnp.broadcast_to(before, path.shape), 0, rec.credit.shape[0] - 1)
+    return rec._replace(credit=rec.credit.at[slot[None, :], jnp.arange(3)[:, None], path[None, :]].add(
+        contribution, mode="drop"))
 
 
 class Training(NamedTuple):
@@ -91,7 +101,8 @@ def _flat(a):
 
 def training_data(rec: VertexRecords, record_weight) -> Training:
     """Local radiance at every vertex, as D-tree records and α samples (all finite)."""
-    later = jnp.cumsum(rec.credit[::-1], axis=0)[::-1][1:]          # Σ_{e > i} credit[e]
+    by_path = jnp.cumsum(rec.credit[::-1], axis=0)[::-1][1:]        # Σ_{e > i} credit[e]
+    later = jnp.take_along_axis(by_path, rec.path[:, None, :], axis=2)  # into each row's lanes
     per_channel = rec.valid[:, None] & (rec.throughput * rec.pdf[:, None] > MIN_THROUGHPUT_PDF)
     local = jnp.where(per_channel, later / jnp.where(per_channel, rec.throughput, 1.0), 0.0)
     radiance = vecmath.mean3(jnp.moveaxis(local, 1, 0))

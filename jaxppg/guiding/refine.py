@@ -191,18 +191,47 @@ def rebuild_dtrees(tree, rho):
     return tree._replace(building=pool, build_root=build_root), dropped
 
 
+LEVEL_CHUNK = 1 << 12   # nodes of one level handled per step of `_per_level`
+
+
+def _per_level(pool, first, last, update, sums):
+    """``sums`` after ``update(nodes, sums)`` for the nodes of each depth lvl = first,
+    …, last (either direction), ``LEVEL_CHUNK`` nodes ``[chunk]`` at a time (beyond the level:
+    the index ``d_cap``). A building pool's nodes in use are numbered level by level
+    (`rebuild_dtrees`), so each level is one index range and the cost follows the nodes in
+    use, not the capacity."""
+    d_cap = pool.child.shape[0]
+    chunk = min(LEVEL_CHUNK, d_cap)
+    key = jnp.where(jnp.arange(d_cap) < pool.count, pool.depth, MAX_DIR_DEPTH + 1)
+    starts = jnp.searchsorted(key, jnp.arange(MAX_DIR_DEPTH + 2), side="left").astype(jnp.int32)
+    step = 1 if last >= first else -1
+
+    def level(i, sums):
+        lvl = first + step * i
+        lo, hi = starts[lvl], starts[lvl + 1]
+
+        def part(j, sums):
+            nodes = lo + j * chunk + jnp.arange(chunk, dtype=jnp.int32)
+            return update(jnp.where(nodes < hi, nodes, d_cap), sums)
+
+        return jax.lax.fori_loop(0, (hi - lo + chunk - 1) // chunk, part, sums)
+
+    return jax.lax.fori_loop(0, abs(last - first) + 1, level, sums)
+
+
 @jax.jit
 def push_down(pool):
     """Spread the energy held by inner quadrants (splat's box filter leaves a wholly covered
     quadrant's share there) uniformly over their subtrees: top down, each of a child node's
     four quadrants gets ¼ of its parent quadrant's sum. Returns the pool with all energy in
     leaf quadrants (inner quadrants 0); the total is unchanged."""
-    def level(lvl, sums):
-        pending = sums.reshape(-1)[jnp.maximum(pool.up, 0)]
-        inherit = (pool.depth == lvl) & (pool.up >= 0)
-        return sums + jnp.where(inherit, 0.25 * pending, 0.0)[:, None]
+    def inherit(nodes, sums):
+        parent = pool.up.at[nodes].get(mode="fill", fill_value=-1)
+        pending = jnp.where(parent >= 0, sums.reshape(-1)[jnp.maximum(parent, 0)], 0.0)
+        return sums.at[nodes].add(jnp.broadcast_to(0.25 * pending[:, None], (nodes.shape[0], 4)),
+                                  mode="drop")
 
-    sums = jax.lax.fori_loop(2, MAX_DIR_DEPTH + 1, level, pool.sums)
+    sums = _per_level(pool, 2, MAX_DIR_DEPTH, inherit, pool.sums)
     return pool._replace(sums=jnp.where(pool.child >= 0, 0.0, sums))
 
 
@@ -213,12 +242,12 @@ def build(tree):
     pool = push_down(tree.building)
     d_cap = pool.child.shape[0]
 
-    def level(j, sums):
-        lvl = MAX_DIR_DEPTH - j          # child depth, deepest first
-        tgt = jnp.where(pool.depth == lvl, pool.up, 4 * d_cap)
-        tgt = jnp.where(tgt >= 0, tgt, 4 * d_cap)
-        return sums.reshape(-1).at[tgt].set(jnp.sum(sums, axis=1), mode="drop").reshape(d_cap, 4)
+    def sum_up(nodes, sums):                # a node's total goes to its parent quadrant
+        parent = pool.up.at[nodes].get(mode="fill", fill_value=-1)
+        total = jnp.sum(sums.at[nodes].get(mode="fill", fill_value=0.0), axis=1)
+        tgt = jnp.where(parent >= 0, parent, 4 * d_cap)
+        return sums.reshape(-1).at[tgt].set(total, mode="drop").reshape(d_cap, 4)
 
-    sums = jax.lax.fori_loop(0, MAX_DIR_DEPTH - 1, level, pool.sums)
+    sums = _per_level(pool, MAX_DIR_DEPTH, 2, sum_up, pool.sums)
     return tree._replace(sampling=pool._replace(sums=sums), samp_root=tree.build_root,
                          samp_weight=tree.build_weight)

@@ -126,10 +126,12 @@ def _survival(settings, guide, throughput):
     return jnp.where(guide.built, 0.99, jnp.clip(peak, 0.1, 0.99))
 
 
-def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
+def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) -> _State:
+    """One bounce of the lanes of ``state`` (lanes ``offset, …`` of the batch's records)."""
     tris, mats, lt = scene.tris, scene.materials, scene.lights
     n = state.alive.shape[0]
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
+    path = index.astype(jnp.int32)
     u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
                      state.depth, index)
     d = state.direction
@@ -152,7 +154,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
     found = jnp.where(state.alive & show, state.throughput * w_emit * emitted, 0.0)
     radiance = state.radiance + found
     if rec is not None:
-        rec = records.credit(rec, state.depth - mis_weighted.astype(jnp.int32), found)
+        rec = records.credit(rec, state.depth - mis_weighted.astype(jnp.int32), found, path)
 
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
     active = state.alive & s.valid & depth_ok
@@ -178,7 +180,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
                            * (power_heuristic(em.pdf, p_dir) * inv_pdf), 0.0)
         radiance = radiance + direct
         if rec is not None:
-            rec = records.credit(rec, state.depth, direct)
+            rec = records.credit(rec, state.depth, direct, path)
 
     if guide is None:
         vs = vecmath.once(_bsdf_sample, g, frame, wi, u[3:6])
@@ -192,7 +194,8 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State) -> _State:
         tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
                                alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, guide.alpha[leaf], 0.0)))
     if rec is not None:
-        rec = records.write_vertex(rec, state.depth, active & (vs.pdf > 0), s.p, vs, throughput)
+        rec = records.write_vertex(rec, state.depth, offset, path, active & (vs.pdf > 0), s.p, vs,
+                                   throughput)
     depth = state.depth + 1
     survival = _survival(settings, guide, throughput)
     roulette = depth >= settings.rr_depth
@@ -220,41 +223,45 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail.
 
     A ``scan`` over the chunks reads each from the (read-only) batch and stacks the new
-    chunks as its output, so no chunk write copies the whole batch."""
+    chunks as its output, so no chunk write copies the whole batch; the tally and the
+    vertex records (written in place) are its carry."""
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
 
-    def chunk(tally, c):
+    def chunk(carry, c):
+        tally, rec = carry
         lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
                  for f in _LANE_FIELDS}
-        sub = state._replace(tally=tally, **lanes)
+        sub = state._replace(tally=tally, records=rec, **lanes)
 
         def traced(sub):
-            out = _bounce(scene, settings, guide, key, sub)
-            return out.tally, {f: getattr(out, f) for f in _LANE_FIELDS}
+            out = _bounce(scene, settings, guide, key, sub, offset=c * CHUNK)
+            return (out.tally, out.records), {f: getattr(out, f) for f in _LANE_FIELDS}
 
-        return jax.lax.cond(c * CHUNK < live, traced, lambda sub: (sub.tally, lanes), sub)
+        return jax.lax.cond(c * CHUNK < live, traced,
+                            lambda sub: ((sub.tally, sub.records), lanes), sub)
 
-    tally, out = jax.lax.scan(chunk, state.tally, jnp.arange(count, dtype=jnp.int32))
+    (tally, rec), out = jax.lax.scan(chunk, (state.tally, state.records),
+                                     jnp.arange(count, dtype=jnp.int32))
     # [count, ..., CHUNK] -> [..., N]
     out = {f: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n) for f, x in out.items()}
-    return _compact(state._replace(depth=state.depth + 1, tally=tally, **out))
+    return _compact(state._replace(depth=state.depth + 1, tally=tally, records=rec, **out))
 
 
 def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None):
     """Radiance ``[3, N]`` arriving along the rays ``(origin, direction)``, the batch's
     `Tally`, and (with a guide and ``settings.record_vertices > 0``) the vertex records.
 
-    Without vertex records and for N > ``CHUNK``, the paths are compacted after every bounce
-    and only the chunks holding live paths are traced (`_compacted_bounce`); with records
-    every bounce runs on the whole batch (the records stay in path order). With ``live``
+    For N > ``CHUNK`` the paths are compacted after every bounce and only the chunks holding
+    live paths are traced (`_compacted_bounce`); the records then have one lane per padded
+    lane, row i in the lane order of bounce i (see `jaxppg.guiding.records`). With ``live``
     (may be traced) only the first ``live`` rays are traced; the others return 0.
     """
     n = origin.shape[1]
     limit = UNBOUNDED_DEPTH if settings.max_depth < 0 else settings.max_depth
     keep = guide is not None and settings.record_vertices > 0
-    chunked = not keep and n > CHUNK
+    chunked = n > CHUNK
     lanes = -(-n // CHUNK) * CHUNK if chunked else n
     pad = lanes - n                     # padding lanes start dead
     state = _State(depth=jnp.asarray(0, jnp.int32), origin=jnp.pad(origin, ((0, 0), (0, pad))),
@@ -263,7 +270,7 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
                    alive=jnp.arange(lanes) < (n if live is None else jnp.minimum(live, n)),
                    prev_pdf=jnp.zeros((lanes,)),
                    prev_delta=jnp.ones((lanes,), bool), tally=_empty_tally(),
-                   records=records.empty(settings.record_vertices, n) if keep else None,
+                   records=records.empty(settings.record_vertices, lanes) if keep else None,
                    index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None)
     if chunked:
         step = lambda st: _compacted_bounce(scene, settings, guide, key, st)
