@@ -55,26 +55,48 @@ def empty(max_vertices: int, n: int) -> VertexRecords:
                          credit=jnp.zeros((k + 1, 3, n), jnp.float32))
 
 
-def write_vertex(rec: VertexRecords, index, offset, path, active, position, sample,
-                 throughput) -> VertexRecords:
-    """Store vertex ``index`` (a traced scalar; ignored when ≥ K) of the active lanes
-    ``offset, offset + 1, …`` (holding paths ``path``)."""
+class BounceRecord(NamedTuple):
+    """What one bounce of n lanes adds to the records: vertex ``index`` of the paths of the
+    lanes where ``keep`` (as `VertexRecords` holds it), and two contributions credited to
+    each lane's path, for its vertices before ``before``."""
+    index: jnp.ndarray         # [] int32: the vertex (the bounce's depth)
+    keep: jnp.ndarray          # [n] bool: the lane sampled a direction
+    path: jnp.ndarray          # [n] int32
+    position: jnp.ndarray      # [3, n]
+    direction: jnp.ndarray     # [3, n]
+    throughput: jnp.ndarray    # [3, n]
+    f_cos: jnp.ndarray         # [3, n]
+    pdf: jnp.ndarray           # [n]
+    p_bsdf: jnp.ndarray        # [n]
+    p_guide: jnp.ndarray       # [n]
+    leaf: jnp.ndarray          # [n] int32
+    delta: jnp.ndarray         # [n] bool
+    before: jnp.ndarray        # [2, n] int32
+    contribution: jnp.ndarray  # [2, 3, n]
+
+
+_ROW_FIELDS = ("position", "direction", "throughput", "f_cos", "pdf", "p_bsdf", "p_guide", "leaf",
+               "delta", "path")
+
+
+def add_bounce(rec: VertexRecords, bounce: BounceRecord, offset) -> VertexRecords:
+    """Write the bounce's vertex into lanes ``offset, offset + 1, …`` of its row (ignored
+    when the index is ≥ K) and credit its contributions."""
     k = rec.pdf.shape[0]
-    slot = jnp.minimum(index, k - 1)
-    keep = active & (index < k)
+    slot = jnp.minimum(bounce.index, k - 1)
+    keep = bounce.keep & (bounce.index < k)
 
-    def put(arr, value):
-        old = jax.lax.dynamic_slice_in_dim(arr[slot], offset, keep.shape[0], axis=-1)
-        mask = keep.reshape((1,) * (old.ndim - 1) + keep.shape) if old.ndim > 1 else keep
-        return arr.at[slot].set(jax.lax.dynamic_update_slice_in_dim(
-            arr[slot], jnp.where(mask, value, old), offset, axis=-1))
+    def put(arr, value):             # one [1, ..., n] block: no copy of the whole row
+        start = (slot,) + (0,) * (arr.ndim - 2) + (offset,)
+        old = jax.lax.dynamic_slice(arr, start, (1,) + arr.shape[1:-1] + keep.shape)
+        new = jnp.where(keep, jnp.asarray(value, arr.dtype)[None], old)
+        return jax.lax.dynamic_update_slice(arr, new, start)
 
-    return rec._replace(position=put(rec.position, position), direction=put(rec.direction, sample.direction),
-                        throughput=put(rec.throughput, throughput), f_cos=put(rec.f_cos, sample.f_cos),
-                        pdf=put(rec.pdf, sample.pdf), p_bsdf=put(rec.p_bsdf, sample.p_bsdf),
-                        p_guide=put(rec.p_guide, sample.p_guide), leaf=put(rec.leaf, sample.leaf),
-                        delta=put(rec.delta, sample.delta), valid=put(rec.valid, True),
-                        path=put(rec.path, path))
+    rec = rec._replace(valid=put(rec.valid, True),
+                       **{f: put(getattr(rec, f), getattr(bounce, f)) for f in _ROW_FIELDS})
+    for j in range(2):
+        rec = credit(rec, bounce.before[j], bounce.contribution[j], bounce.path)
+    return rec
 
 
 def credit(rec: VertexRecords, before, contribution, path) -> VertexRecords:

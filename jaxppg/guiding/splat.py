@@ -303,46 +303,71 @@ def _spatial_record(tree, p, uv, energy, weight, active, spatial_filter, directi
     return _leaf_record(tree, leaf_of(tree, p), uv, energy, weight, active, directional_filter, key)
 
 
+def _pack(mask, arrays, size):
+    """The lanes where ``mask`` holds first (a stable partition) in every array ``[..., M]``,
+    padded with zeros to a multiple of ``size`` lanes, and their number."""
+    n = mask.shape[0]
+    perm = vecmath.live_first(mask)
+    pad = lambda a: jnp.pad(vecmath.take(a, perm), [(0, 0)] * (a.ndim - 1) + [(0, (-n) % size)])
+    return [pad(a) for a in arrays], jnp.sum(mask, dtype=jnp.int32)
+
+
+def _over_chunks(live, size, chunk, carry):
+    """``carry = chunk(c, active [size], carry)`` for the chunks c of ``size`` lanes that hold
+    some of the first ``live`` lanes (the others are skipped)."""
+    body = lambda c, carry: chunk(c, c * size + jnp.arange(size, dtype=jnp.int32) < live, carry)
+    return jax.lax.fori_loop(0, (live + size - 1) // size, body, carry)
+
+
+def _lanes(a, c, size):
+    return jax.lax.dynamic_slice_in_dim(a, c * size, size, axis=-1)
+
+
 def _record_energy(tree, p, uv, energy, carries, spatial_filter, directional_filter, key):
     """Splat the energy of the records where ``carries`` holds, CHUNK at a time: they are
     packed first and only the chunks holding them are walked, so the records without energy
     (most of them when light is hard to find) cost nothing, and each chunk's box-filter walk
     runs only as long as its own longest one."""
-    n = carries.shape[0]
-    size = min(CHUNK, n)
-    perm = vecmath.live_first(carries)
-    pad = lambda a: jnp.pad(vecmath.take(a, perm), [(0, 0)] * (a.ndim - 1) + [(0, (-n) % size)])
-    p, uv, energy = pad(p), pad(uv), pad(energy)
-    live = jnp.sum(carries, dtype=jnp.int32)
+    size = min(CHUNK, carries.shape[0])
+    (p, uv, energy), live = _pack(carries, (p, uv, energy), size)
 
-    def chunk(c, tree):
-        lanes = [jax.lax.dynamic_slice_in_dim(a, c * size, size, axis=-1) for a in (p, uv, energy)]
-        active = c * size + jnp.arange(size, dtype=jnp.int32) < live
-        return _spatial_record(tree, *lanes, None, active, spatial_filter, directional_filter,
-                               jax.random.fold_in(key, c))
+    def chunk(c, active, tree):
+        return _spatial_record(tree, _lanes(p, c, size), _lanes(uv, c, size), _lanes(energy, c, size),
+                               None, active, spatial_filter, directional_filter, jax.random.fold_in(key, c))
 
-    return jax.lax.fori_loop(0, (live + size - 1) // size, chunk, tree)
+    return _over_chunks(live, size, chunk, tree)
 
 
 @partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
 def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter):
+    """The valid records are packed first and handled CHUNK at a time (lanes of vertices that
+    do not exist cost nothing): weight (and the stochastic filter's jitter), then energy."""
     energy = value * weight
     finite = (jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(w), axis=0)
               & jnp.isfinite(value) & jnp.isfinite(weight) & jnp.isfinite(energy))
     valid = finite & (weight > 0) & (value >= 0)
     rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
-    energy = jnp.where(valid, energy, 0.0)
-    weight = jnp.where(valid, weight, 0.0)
-    p = to_cube(tree, jnp.where(valid[None, :], x, 0.0))
-    uv = to_square(jnp.where(valid[None, :], w, 0.0))
+    size = min(CHUNK, valid.shape[0])
+    (x, w, energy, weight), live = _pack(valid, (x, w, energy, weight), size)
     k_s, k_d = jax.random.split(key)
-    if spatial_filter == "stochastic":
-        ext = _leaf_extent(tree, leaf_of(tree, p))
-        j = _spatial_footprint(p, ext) + ext * jax.random.uniform(k_s, p.shape, jnp.float32)
-        p = jnp.clip(j, 0.0, ONE_MINUS)
-    tree = _spatial_record(tree, p, uv, energy, weight, valid, spatial_filter, None, k_d)
-    tree = _record_energy(tree, p, uv, energy, valid & (energy > 0), spatial_filter,
-                          directional_filter, k_d)
+
+    def weights(c, active, carry):
+        tree, p_all, uv_all = carry
+        p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
+        uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
+        if spatial_filter == "stochastic":
+            ext = _leaf_extent(tree, leaf_of(tree, p))
+            jitter = jax.random.uniform(jax.random.fold_in(k_s, c), p.shape, jnp.float32)
+            p = jnp.clip(_spatial_footprint(p, ext) + ext * jitter, 0.0, ONE_MINUS)
+        tree = _spatial_record(tree, p, uv, _lanes(energy, c, size), _lanes(weight, c, size),
+                               active, spatial_filter, None, k_d)
+        put = lambda all_, a: jax.lax.dynamic_update_slice_in_dim(all_, a, c * size, axis=-1)
+        return tree, put(p_all, p), put(uv_all, uv)
+
+    m = energy.shape[0]
+    tree, p, uv = _over_chunks(live, size, weights, (tree, jnp.zeros((3, m)), jnp.zeros((2, m))))
+    tree = _record_energy(tree, p, uv, energy, (jnp.arange(m) < live) & (energy > 0),
+                          spatial_filter, directional_filter, k_d)
     return tree, rejected
 
 

@@ -126,8 +126,9 @@ def _survival(settings, guide, throughput):
     return jnp.where(guide.built, 0.99, jnp.clip(peak, 0.1, 0.99))
 
 
-def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) -> _State:
-    """One bounce of the lanes of ``state`` (lanes ``offset, …`` of the batch's records)."""
+def _bounce(scene, settings: PathSettings, guide, key, state: _State):
+    """One bounce of the lanes of ``state``: the new state (its records untouched) and, when
+    vertex records are kept, the bounce's `records.BounceRecord` (else None)."""
     tris, mats, lt = scene.tris, scene.materials, scene.lights
     n = state.alive.shape[0]
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
@@ -138,7 +139,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) 
     hit = accel.intersect(scene.accel, state.origin, d, jnp.full((n,), jnp.inf))
     rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
     s = vecmath.once(surface_at, tris, hit)
-    rec = state.records
+    keep = _keeps_records(settings, guide)
     nee_on = settings.nee if guide is None else (settings.nee & guide.nee_on)
 
     # Emission found by the sampled direction: a hit area light, or the environment on a miss.
@@ -153,8 +154,6 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) 
         w_emit = jnp.where(mis_weighted, power_heuristic(state.prev_pdf, light_pdf), 1.0)
     found = jnp.where(state.alive & show, state.throughput * w_emit * emitted, 0.0)
     radiance = state.radiance + found
-    if rec is not None:
-        rec = records.credit(rec, state.depth - mis_weighted.astype(jnp.int32), found, path)
 
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
     active = state.alive & s.valid & depth_ok
@@ -179,8 +178,8 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) 
         direct = jnp.where(visible, state.throughput * f * em.radiance
                            * (power_heuristic(em.pdf, p_dir) * inv_pdf), 0.0)
         radiance = radiance + direct
-        if rec is not None:
-            rec = records.credit(rec, state.depth, direct, path)
+    else:
+        direct = jnp.zeros_like(found)
 
     if guide is None:
         vs = vecmath.once(_bsdf_sample, g, frame, wi, u[3:6])
@@ -193,9 +192,15 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) 
         counted = active & (vs.pdf > 0) & ~vs.delta
         tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
                                alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, guide.alpha[leaf], 0.0)))
-    if rec is not None:
-        rec = records.write_vertex(rec, state.depth, offset, path, active & (vs.pdf > 0), s.p, vs,
-                                   throughput)
+    bounce = None
+    if keep:
+        bounce = records.BounceRecord(
+            index=state.depth, keep=active & (vs.pdf > 0), path=path, position=s.p,
+            direction=vs.direction, throughput=throughput, f_cos=vs.f_cos, pdf=vs.pdf,
+            p_bsdf=vs.p_bsdf, p_guide=vs.p_guide, leaf=vs.leaf, delta=vs.delta,
+            before=jnp.stack([state.depth - mis_weighted.astype(jnp.int32),
+                              jnp.broadcast_to(state.depth, (n,))]),
+            contribution=jnp.stack([found, direct]))
     depth = state.depth + 1
     survival = _survival(settings, guide, throughput)
     roulette = depth >= settings.rr_depth
@@ -204,8 +209,20 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State, offset=0) 
     alive = active & survives & (vecmath.max3(throughput) > 0)
     return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction), direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
-                  prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=rec,
-                  index=state.index)
+                  prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=state.records,
+                  index=state.index), bounce
+
+
+def _keeps_records(settings: PathSettings, guide) -> bool:
+    return guide is not None and settings.record_vertices > 0
+
+
+def _plain_bounce(scene, settings, guide, key, state: _State) -> _State:
+    """One bounce of the whole batch (lanes never move), its vertex records written."""
+    state, bounce = _bounce(scene, settings, guide, key, state)
+    if bounce is None:
+        return state
+    return state._replace(records=records.add_bounce(state.records, bounce, 0))
 
 
 def _compact(state: _State) -> _State:
@@ -224,7 +241,8 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
 
     A ``scan`` over the chunks reads each from the (read-only) batch and stacks the new
     chunks as its output, so no chunk write copies the whole batch; the tally and the
-    vertex records (written in place) are its carry."""
+    vertex records are its carry (written outside the ``cond`` that skips dead chunks, which
+    would otherwise copy them)."""
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
@@ -233,14 +251,19 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
         tally, rec = carry
         lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
                  for f in _LANE_FIELDS}
-        sub = state._replace(tally=tally, records=rec, **lanes)
+        sub = state._replace(tally=tally, records=None, **lanes)
 
         def traced(sub):
-            out = _bounce(scene, settings, guide, key, sub, offset=c * CHUNK)
-            return (out.tally, out.records), {f: getattr(out, f) for f in _LANE_FIELDS}
+            out, bounce = _bounce(scene, settings, guide, key, sub)
+            return out.tally, bounce, {f: getattr(out, f) for f in _LANE_FIELDS}
 
-        return jax.lax.cond(c * CHUNK < live, traced,
-                            lambda sub: ((sub.tally, sub.records), lanes), sub)
+        # a skipped chunk records nothing; the records are written outside the cond, in place
+        nothing = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(traced, sub)[1])
+        tally, bounce, out = jax.lax.cond(c * CHUNK < live, traced,
+                                          lambda sub: (sub.tally, nothing, lanes), sub)
+        if bounce is not None:
+            rec = records.add_bounce(rec, bounce, c * CHUNK)
+        return (tally, rec), out
 
     (tally, rec), out = jax.lax.scan(chunk, (state.tally, state.records),
                                      jnp.arange(count, dtype=jnp.int32))
@@ -260,7 +283,7 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     """
     n = origin.shape[1]
     limit = UNBOUNDED_DEPTH if settings.max_depth < 0 else settings.max_depth
-    keep = guide is not None and settings.record_vertices > 0
+    keep = _keeps_records(settings, guide)
     chunked = n > CHUNK
     lanes = -(-n // CHUNK) * CHUNK if chunked else n
     pad = lanes - n                     # padding lanes start dead
@@ -275,7 +298,7 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     if chunked:
         step = lambda st: _compacted_bounce(scene, settings, guide, key, st)
     else:
-        step = lambda st: _bounce(scene, settings, guide, key, st)
+        step = lambda st: _plain_bounce(scene, settings, guide, key, st)
     state = jax.lax.while_loop(lambda st: jnp.any(st.alive) & (st.depth < limit), step, state)
     radiance = state.radiance
     if chunked:   # back to path order
