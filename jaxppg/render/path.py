@@ -214,6 +214,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
 
 
 def _keeps_records(settings: PathSettings, guide) -> bool:
+    """Whether a trace keeps vertex records (guided, ``record_vertices > 0``)."""
     return guide is not None and settings.record_vertices > 0
 
 
@@ -241,8 +242,8 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
 
     A ``scan`` over the chunks reads each from the (read-only) batch and stacks the new
     chunks as its output, so no chunk write copies the whole batch; the tally and the
-    vertex records are its carry (written outside the ``cond`` that skips dead chunks, which
-    would otherwise copy them)."""
+    vertex records are its carry (a chunk's `records.BounceRecord` is written after the
+    ``cond`` that skips dead chunks; a skipped chunk's records nothing)."""
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
@@ -257,7 +258,6 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
             out, bounce = _bounce(scene, settings, guide, key, sub)
             return out.tally, bounce, {f: getattr(out, f) for f in _LANE_FIELDS}
 
-        # a skipped chunk records nothing; the records are written outside the cond, in place
         nothing = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(traced, sub)[1])
         tally, bounce, out = jax.lax.cond(c * CHUNK < live, traced,
                                           lambda sub: (sub.tally, nothing, lanes), sub)
