@@ -243,7 +243,7 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     A ``scan`` over the chunks reads each from the (read-only) batch and stacks the new
     chunks as its output, so no chunk write copies the whole batch; the tally and the
     vertex records are its carry (a chunk's `records.BounceRecord` is written after the
-    ``cond`` that skips dead chunks; a skipped chunk's records nothing)."""
+    ``cond`` that skips dead chunks; a skipped chunk records nothing)."""
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
