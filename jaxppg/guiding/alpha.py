@@ -186,7 +186,7 @@ def _train_slice(theta, state, samples: SelectionSamples, loss: str):
     order = _stable_order(key, num_leaves + 1)
     # the float fields as one [5, N] table: XLA on CPU copies separate large loop-invariant
     # arrays into the loop below on every step (measured 5x slower per step)
-    table = jnp.stack([a for a in samples[1:]])[:, order]
+    table = jnp.stack(samples[1:])[:, order]
     counts = jax.ops.segment_sum(ok.astype(jnp.int32), samples.leaf, num_segments=num_leaves)
     starts = jnp.cumsum(counts) - counts
     groups = -(-num_leaves // SLOTS)

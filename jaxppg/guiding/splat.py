@@ -129,9 +129,9 @@ def _dir_cells(pool, root, f, s):
     return area, node.reshape(4, -1), q.reshape(4, -1), qlo.reshape(2, 4, -1), ch.reshape(4, -1)
 
 
-def _dir_walk(pool, start, lo, size, f, s, energy, active):
+def _dir_walk(pool, start, lo, f, s, energy, active):
     """Splat the part of the footprint ``[f, f + s]²`` (wrapping in v) inside the subtree of
-    node ``start`` (lower corner ``lo``, side ``size``): a stackless depth-first walk that
+    node ``start`` (a cell of side ``s``, lower corner ``lo``): a stackless depth-first walk that
     enters only the nodes the footprint partly overlaps, one step per node entered or left.
     Entering a node splats into all its overlapped leaf quadrants and all its wholly covered
     inner quadrants at once (the latter hold it for their subtree, see `refine.push_down`);
@@ -173,7 +173,7 @@ def _dir_walk(pool, start, lo, size, f, s, energy, active):
         return sums, node_n, lo_n, size_n, slot_n, entered_n, done | finish
 
     n = start.shape[0]
-    init = (pool.sums, start, lo, size, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool), ~active)
+    init = (pool.sums, start, lo, s, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool), ~active)
     return pool._replace(sums=jax.lax.while_loop(lambda st: jnp.any(~st[6]), body, init)[0])
 
 
@@ -191,21 +191,16 @@ def _dir_box(pool, root, uv, energy, active):
     sums = _add_quadrant(pool.sums, node, q, energy * area / (s * s),
                          active & (area > 0) & ((ch < 0) | covered))
     walk = (active & (area > 0) & (ch >= 0) & ~covered).reshape(-1)    # [4N] cell lanes
-    n4 = walk.shape[0]
-    size = min(WALK_CHUNK, n4)
-    perm = vecmath.live_first(walk)
-    perm = jnp.pad(perm, (0, (-n4) % size))
-    record = perm % root.shape[0]
-    start, lo = ch.reshape(-1), qlo.reshape(2, -1)
-    count = jnp.sum(walk, dtype=jnp.int32)
+    record = jnp.arange(walk.shape[0], dtype=jnp.int32) % root.shape[0]
+    size = min(WALK_CHUNK, walk.shape[0])
+    (start, lo, record), count = _pack(walk, (ch.reshape(-1), qlo.reshape(2, -1), record), size)
 
-    def chunk(c, pool):
-        lanes = jax.lax.dynamic_slice_in_dim(perm, c * size, size)
-        rec = jax.lax.dynamic_slice_in_dim(record, c * size, size)
-        live = c * size + jnp.arange(size, dtype=jnp.int32) < count
-        return _dir_walk(pool, start[lanes], lo[:, lanes], s[rec], f[:, rec], s[rec], energy[rec], live)
+    def chunk(c, live, pool):
+        rec = _lanes(record, c, size)
+        return _dir_walk(pool, _lanes(start, c, size), _lanes(lo, c, size), f[:, rec], s[rec],
+                         energy[rec], live)
 
-    return jax.lax.fori_loop(0, (count + size - 1) // size, chunk, pool._replace(sums=sums))
+    return _over_chunks(count, size, chunk, pool._replace(sums=sums))
 
 
 def _dir_record(pool, root, uv, energy, active, directional_filter, key):
