@@ -95,6 +95,30 @@ def sincos_2pi(u):
     return jnp.where((k == 1) | (k == 2), -c, c), jnp.where(k >= 2, -s, s)
 
 
+_TAN_PI_12 = 2.0 - 3.0 ** 0.5
+_SQRT3 = 3.0 ** 0.5
+
+
+def atan2(y, x):
+    """``atan2(y, x)`` in [−π, π] as a vectorisable polynomial (XLA's CPU atan2 costs ~30 ns).
+
+    With a = min(|x|, |y|) / max(|x|, |y|) ∈ [0, 1]: for a > tan(π/12),
+    atan a = π/6 + atan b with b = (√3 a − 1) / (a + √3), so |b| ≤ tan(π/12) either way and
+    the Taylor series of atan b to b¹¹ is exact to float32 (truncation < 3e-9); then the octant.
+    ``atan2(0, 0) = 0``."""
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    big, small = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    a = jnp.where(big > 0, small / jnp.where(big > 0, big, 1.0), 0.0)
+    reduced = a > _TAN_PI_12
+    b = jnp.where(reduced, (_SQRT3 * a - 1.0) / (a + _SQRT3), a)
+    b2 = b * b
+    r = b * (1.0 + b2 * (-1.0 / 3 + b2 * (1.0 / 5 + b2 * (-1.0 / 7 + b2 * (1.0 / 9 - b2 / 11)))))
+    r = jnp.where(reduced, jnp.pi / 6 + r, r)
+    r = jnp.where(ay > ax, 0.5 * jnp.pi - r, r)
+    r = jnp.where(x < 0, jnp.pi - r, r)
+    return jnp.where(y < 0, -r, r)
+
+
 def luminance(rgb):
     """Rec. 709 luminance of ``[3, ...]`` linear RGB (the weights Mitsuba 3 uses)."""
     return 0.212671 * rgb[0] + 0.715160 * rgb[1] + 0.072169 * rgb[2]

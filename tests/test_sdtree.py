@@ -263,9 +263,16 @@ def test_pdf_of_sample_equals_returned_pdf(seed):
     np.testing.assert_allclose(sdtree.square_pdf(tree.sampling, leaf, uv), p_sq, rtol=1e-5)
     np.testing.assert_allclose(p, np.asarray(p_sq) / (4 * np.pi), rtol=1e-6)
     # through the float32 map (u, v) -> ω -> (u, v) a direction within ~1e-7 of a cell border
-    # may land in the neighbouring cell: that is the only allowed disagreement
+    # may land in the neighbouring cell (and the map's last bit may differ between compiled
+    # kernels): that is the only allowed disagreement
     uv, back = np.asarray(uv), np.asarray(directions.to_square(w))
-    moved = host_cell(c, back) != host_cell(c, uv)
+    cell = host_cell(c, uv)
+    moved = host_cell(c, back) != cell
+    for axis in (0, 1):
+        for side in (0.0, 1.0):
+            nudged = back.copy()
+            nudged[axis] = np.nextafter(np.nextafter(back[axis], side), side)
+            moved |= host_cell(c, nudged) != cell
     agree = np.abs(q - p) <= 1e-5 * p
     assert np.all(agree | moved)
     assert np.max(np.abs(back - uv)[:, moved], initial=0.0) < 3e-7

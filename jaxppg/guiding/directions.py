@@ -10,6 +10,8 @@ is pulled in by one ulp) so that a quadtree descent never steps outside the squa
 import jax.numpy as jnp
 import numpy as np
 
+from ..vecmath import atan2, sincos_2pi
+
 FOUR_PI = 4.0 * jnp.pi
 INV_FOUR_PI = 1.0 / FOUR_PI
 ONE_MINUS = float(np.nextafter(np.float32(1.0), np.float32(0.0)))  # largest float32 < 1
@@ -18,7 +20,7 @@ ONE_MINUS = float(np.nextafter(np.float32(1.0), np.float32(0.0)))  # largest flo
 def to_square(w):
     """Unit directions ``[3, N]`` -> ``[2, N]`` coordinates ``(u, v)`` in ``[0, 1)``."""
     u = jnp.clip((w[2] + 1.0) * 0.5, 0.0, ONE_MINUS)
-    v = jnp.arctan2(w[1], w[0]) * (0.5 / jnp.pi)
+    v = atan2(w[1], w[0]) * (0.5 / jnp.pi)
     v = jnp.where(v < 0.0, v + 1.0, v)
     return jnp.stack([u, jnp.clip(v, 0.0, ONE_MINUS)])
 
@@ -27,5 +29,5 @@ def from_square(uv):
     """Inverse of :func:`to_square`: ``[2, N]`` -> unit directions ``[3, N]``."""
     z = jnp.clip(2.0 * uv[0] - 1.0, -1.0, 1.0)
     r = jnp.sqrt(jnp.maximum(0.0, 1.0 - z * z))
-    phi = 2.0 * jnp.pi * uv[1]
-    return jnp.stack([r * jnp.cos(phi), r * jnp.sin(phi), z])
+    cos_phi, sin_phi = sincos_2pi(uv[1])
+    return jnp.stack([r * cos_phi, r * sin_phi, z])

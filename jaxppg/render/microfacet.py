@@ -8,7 +8,7 @@ Every function is finite for any input, including grazing directions.
 """
 import jax.numpy as jnp
 
-from jaxppg.vecmath import dot
+from jaxppg.vecmath import dot, sincos_2pi
 
 
 def unit(x, y, z):
@@ -45,10 +45,10 @@ def sample_visible(wi, alpha, u):
     unstretch. ``wi`` must have wi_z > 0; ``u`` is ``[2, N]``.
     """
     wx, wy, wz = unit(alpha * wi[0], alpha * wi[1], wi[2])
-    phi = 2.0 * jnp.pi * u[0]
+    cos_phi, sin_phi = sincos_2pi(u[0])
     z = (1.0 - u[1]) * (1.0 + wz) - wz
     r = jnp.sqrt(jnp.maximum(1.0 - z * z, 0.0))
-    return unit(alpha * (r * jnp.cos(phi) + wx), alpha * (r * jnp.sin(phi) + wy),
+    return unit(alpha * (r * cos_phi + wx), alpha * (r * sin_phi + wy),
                 jnp.maximum(z + wz, 0.0))
 
 
