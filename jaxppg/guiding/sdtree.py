@@ -20,7 +20,9 @@ spatial split share their parent's sampling tree (it is read-only until the next
 
 Densities. With s_i the quadrant sums of a node, the density on the unit square is
 p(u, v) = prod over the levels of 4 s_i / (s_0 + s_1 + s_2 + s_3) (0 where s_i = 0), and per
-steradian p / 4π (:mod:`~jaxppg.guiding.directions`). A leaf whose sampling tree has no
+steradian p / 4π (:mod:`~jaxppg.guiding.directions`). In a built tree an inner quadrant's sum
+is its child's total, so the product telescopes to 4^d s / Σ s_root for the leaf quadrant
+(depth d, sum s) holding (u, v), which :func:`square_pdf` evaluates. A leaf whose sampling tree has no
 energy or no weight is uniform, 1 / 4π. :func:`sample` warps ``u[2, N]`` hierarchically: at
 each level one of the two numbers, alternately, picks the quadrant by the cumulative shares
 s_0, s_0 + s_1, ... of Σ s and is rescaled into the share picked; in the leaf quadrant
@@ -276,9 +278,42 @@ def square_walk(pool, root, x, sampling):
     return jnp.where(sampling, jnp.minimum(w.origin + w.size * w.xi, top), x), w.factor
 
 
+def leaf_quadrant(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
+    """Flat index ``4 n + q`` of the leaf quadrant holding ``uv [2, N]`` in the D-trees at
+    ``root``, or with ``depth_limit`` (scalar or ``[N]``) of the quadrant holding it whose node
+    is the deepest at most that deep.
+
+    A while loop over depth whose only state is one int32 per lane: the node of a lane still
+    descending (>= 0), or −1 − (4 n + q) once it is done. The quadrant at level i is binary
+    digit i + 1 of u and of v, read from the coordinates scaled to 2^MAX_DIR_DEPTH-bit
+    integers (exact for uv in [0, 1)), so nothing else is carried (one kernel per level)."""
+    bits = MAX_DIR_DEPTH
+    cells = (uv * float(1 << bits)).astype(jnp.uint32)
+    child = pool.child.reshape(-1)
+
+    def body(s):
+        code, i = s
+        shift = (bits - 1 - i).astype(jnp.uint32)
+        q = (((cells[0] >> shift) & 1) + 2 * ((cells[1] >> shift) & 1)).astype(jnp.int32)
+        slot = 4 * jnp.maximum(code, 0) + q
+        ch = child[slot]
+        down = (ch >= 0) & (i + 2 <= depth_limit)           # the child's depth is i + 2
+        return jnp.where(code >= 0, jnp.where(down, ch, -1 - slot), code), i + 1
+
+    code, _ = jax.lax.while_loop(lambda s: jnp.any(s[0] >= 0), body, (root, jnp.int32(0)))
+    return -1 - code
+
+
 def square_pdf(pool, root, uv):
-    """Density on the unit square of the D-trees at ``root [N]`` at ``uv [2, N]``."""
-    return square_walk(pool, root, uv, jnp.zeros(root.shape, bool))[1]
+    """Density on the unit square of the (built) D-trees at ``root [N]`` at ``uv [2, N]``.
+
+    In a built tree an inner quadrant's sum is its child node's total, so the product over
+    the levels telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root for the leaf quadrant of
+    sum s at depth d (`leaf_quadrant`)."""
+    slot = leaf_quadrant(pool, root, uv)
+    total = jnp.sum(pool.sums[root], axis=1)
+    share = pool.sums.reshape(-1)[slot] / jnp.where(total > 0, total, 1.0)
+    return jnp.where(total > 0, jnp.exp2(2.0 * pool.depth[slot >> 2].astype(jnp.float32)) * share, 0.0)
 
 
 def square_sample(pool, root, u):

@@ -52,7 +52,7 @@ import numpy as np
 from .. import vecmath
 from ..errors import JaxppgError
 from .directions import ONE_MINUS, to_square
-from .sdtree import leaf_of, quadrant, to_cube
+from .sdtree import MAX_DIR_DEPTH, leaf_of, leaf_quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
 CHUNK = 1 << 12   # records per chunk of an energy splat
@@ -65,25 +65,16 @@ def _overlap(a0, a1, b0, b1):
     return jnp.maximum(0.0, jnp.minimum(a1, b1) - jnp.maximum(a0, b0))
 
 
-def _dir_leaf(pool, root, uv):
-    """Leaf quadrant containing ``uv``: ``(node, quadrant, side of the quadrant)``."""
-    child = pool.child.reshape(-1)
+def _dir_leaf(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
+    """The quadrant holding ``uv`` of the deepest node at most ``depth_limit`` deep (by default
+    the leaf quadrant): ``(node, quadrant, depth of the node)``; its side is 2^-depth."""
+    slot = leaf_quadrant(pool, root, uv, depth_limit)
+    node = slot >> 2
+    return node, slot & 3, pool.depth[node]
 
-    def body(s):
-        node, q, uv, size, active, _ = s
-        qn, uvn = quadrant(uv)
-        ch = child[4 * node + qn]
-        q = jnp.where(active, qn, q)
-        size = jnp.where(active, 0.5 * size, size)
-        uv = jnp.where(active, uvn, uv)
-        go = active & (ch >= 0)
-        return jnp.where(go, ch, node), q, uv, size, go, jnp.any(go)
 
-    n = root.shape[0]
-    init = (root, jnp.zeros(n, jnp.int32), uv, jnp.ones(n, jnp.float32), jnp.ones(n, bool),
-            jnp.bool_(True))
-    node, q, _, size, _, _ = jax.lax.while_loop(lambda s: s[5], body, init)
-    return node, q, size
+def _side(depth):
+    return jnp.exp2(-depth.astype(jnp.float32))
 
 
 def _add_quadrant(sums, node, q, energy, active):
@@ -99,33 +90,22 @@ def _dir_footprint(uv, size):
     return jnp.stack([fu, uv[1] - 0.5 * size])
 
 
-def _dir_cells(pool, root, f, s):
-    """The 2 x 2 block of cells of side ``s`` (the footprint's own level) that the footprint
-    ``[f, f + s]²`` can overlap, as ``[4, N]`` lanes: the overlap area, and the deepest node
-    quadrant containing the cell — ``(node, q, lower corner, child)``: a leaf quadrant as
-    large as the cell or larger (``child < 0``), or the cell itself, refined (``child ≥ 0``)."""
+def _dir_cells(pool, root, f, depth):
+    """The 2 x 2 block of cells of side s = 2^-depth (the footprint's own level) that the
+    footprint ``[f, f + s]²`` can overlap, as ``[4, N]`` lanes: the overlap area, and the
+    deepest node quadrant containing the cell — ``(node, q, lower corner, child)``: a leaf
+    quadrant as large as the cell or larger (``child < 0``), or the cell itself, refined
+    (``child ≥ 0``)."""
+    s = _side(depth)
     cell = jnp.floor(f / s)[:, None, :] + _QUADRANT_BITS[:, :, None]     # [2, 4, N], exact
     lo = cell * s
     area = _overlap(f[0], f[0] + s, lo[0], lo[0] + s) * _overlap(f[1], f[1] + s, lo[1], lo[1] + s)
     centre = jnp.stack([lo[0], lo[1] - jnp.floor(lo[1])]) + 0.5 * s    # v wrapped into [0, 1)
-    flat = lambda a: a.reshape(*a.shape[:-2], -1)
-    centre, root4, s4 = flat(centre), jnp.tile(root, 4), jnp.tile(s, 4)
-
-    def quadrant_at(node, nlo, size):
-        h = 0.5 * size
-        rel = jnp.where(centre - nlo >= h, 1.0, 0.0)
-        q = (rel[0] + 2 * rel[1]).astype(jnp.int32)
-        return q, nlo + rel * h, h, pool.child[node, q]
-
-    def body(st):
-        node, nlo, size, _ = st
-        q, qlo, h, ch = quadrant_at(node, nlo, size)
-        go = (ch >= 0) & (h > s4)
-        return (jnp.where(go, ch, node), jnp.where(go, qlo, nlo), jnp.where(go, h, size), jnp.any(go))
-
-    init = (root4, jnp.zeros_like(centre), jnp.ones_like(s4), jnp.bool_(True))
-    node, nlo, size, _ = jax.lax.while_loop(lambda st: st[3], body, init)
-    q, qlo, _, ch = quadrant_at(node, nlo, size)
+    centre = jnp.clip(centre.reshape(2, -1), 0.0, ONE_MINUS)            # (u > 1: no overlap)
+    node, q, d = _dir_leaf(pool, jnp.tile(root, 4), centre, jnp.tile(depth, 4))
+    side = _side(d)
+    qlo = jnp.floor(centre / side) * side                              # exact: dyadic
+    ch = pool.child[node, q]
     return area, node.reshape(4, -1), q.reshape(4, -1), qlo.reshape(2, 4, -1), ch.reshape(4, -1)
 
 
@@ -184,9 +164,10 @@ def _dir_box(pool, root, uv, energy, active):
     the overlap at once; only a cell refined below its level and partly covered needs a walk
     of its subtree (`_dir_walk`). These are packed and walked ``WALK_CHUNK`` at a time, so a
     walk's length is set by how much finer the neighbouring cells are, not by the depth."""
-    _, _, s = _dir_leaf(pool, root, uv)
+    _, _, depth = _dir_leaf(pool, root, uv)
+    s = _side(depth)
     f = _dir_footprint(uv, s)
-    area, node, q, qlo, ch = _dir_cells(pool, root, f, s)
+    area, node, q, qlo, ch = _dir_cells(pool, root, f, depth)
     covered = area >= s * s
     sums = _add_quadrant(pool.sums, node, q, energy * area / (s * s),
                          active & (area > 0) & ((ch < 0) | covered))
@@ -208,7 +189,7 @@ def _dir_record(pool, root, uv, energy, active, directional_filter, key):
     if directional_filter == "box":
         return _dir_box(pool, root, uv, energy, active)
     if directional_filter == "stochastic":
-        _, _, s = _dir_leaf(pool, root, uv)
+        s = _side(_dir_leaf(pool, root, uv)[2])
         f = _dir_footprint(uv, s)
         j = f + s * jax.random.uniform(key, uv.shape, jnp.float32)
         uv = jnp.stack([jnp.clip(j[0], 0.0, ONE_MINUS),

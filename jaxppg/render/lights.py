@@ -15,6 +15,9 @@ import numpy as np
 from .. import vecmath
 from . import warp
 
+# up to this many emitter triangles the selection compares against every cdf entry at once
+COMPARE_ALL_EMITTERS = 32
+
 
 class Lights(NamedTuple):
     tri: jnp.ndarray            # [L] int32 emissive triangle ids (L >= 1; padded with pmf 0)
@@ -70,21 +73,25 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point) -> EmitterSample:
     """Sample an emitter as seen from points ``p[3, N]`` (uniforms ``u_select[N]``, ``u_point[2, N]``)."""
     n = p.shape[1]
     choose_env = u_select < lights.env_pmf
-    slot = jnp.clip(jnp.searchsorted(lights.cdf, u_select - lights.env_pmf, side="right"),
+    # few triangles: all comparisons in one fused pass (the binary search is a loop of gathers)
+    method = "compare_all" if lights.cdf.shape[0] <= COMPARE_ALL_EMITTERS else "scan"
+    slot = jnp.clip(jnp.searchsorted(lights.cdf, u_select - lights.env_pmf, side="right", method=method),
                     0, lights.tri.shape[0] - 1)
-    tri = lights.tri[slot]
+    # per lane from the emitter triangles' own rows (for a few emitters: selects, no gathers)
+    emitter = lambda table: vecmath.take(vecmath.take(table, lights.tri), slot)
     # uniform point on the triangle: b1 = 1 - sqrt(u0), b2 = u1 sqrt(u0)
     su = jnp.sqrt(u_point[0])
     b1, b2 = 1.0 - su, u_point[1] * su
-    q = vecmath.take(tris.p0, tri) + b1 * vecmath.take(tris.e1, tri) + b2 * vecmath.take(tris.e2, tri)
+    q = emitter(tris.p0) + b1 * emitter(tris.e1) + b2 * emitter(tris.e2)
     to_light = q - p
     dist2 = vecmath.dot(to_light, to_light)
     dist = jnp.sqrt(dist2)
     d_tri = to_light / jnp.where(dist > 0, dist, 1.0)
-    cos_light = -vecmath.dot(vecmath.take(tris.ng, tri), d_tri)
-    pdf_tri = lights.pmf_per_area[tri] * dist2 / jnp.where(jnp.abs(cos_light) > 0, jnp.abs(cos_light), 1.0)
-    emits = (cos_light > 0) & (dist > 0) & (lights.pmf_per_area[tri] > 0)
-    le_tri = jnp.where(emits, vecmath.take(tris.radiance, tri), 0.0)
+    cos_light = -vecmath.dot(emitter(tris.ng), d_tri)
+    pmf_per_area = emitter(lights.pmf_per_area)
+    pdf_tri = pmf_per_area * dist2 / jnp.where(jnp.abs(cos_light) > 0, jnp.abs(cos_light), 1.0)
+    emits = (cos_light > 0) & (dist > 0) & (pmf_per_area > 0)
+    le_tri = jnp.where(emits, emitter(tris.radiance), 0.0)
     pdf_tri = jnp.where(emits, pdf_tri, 0.0)
     # uniform direction on the sphere (skipped without an environment: never chosen then)
     d_env = jax.lax.cond(lights.env_pmf > 0, warp.uniform_sphere,
@@ -97,16 +104,29 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point) -> EmitterSample:
                          pdf=jnp.where(choose_env, pdf_env, pdf_tri))
 
 
-def hit_emission(tris, surface, direction):
+def _at_emitters(lights: Lights, table, prim):
+    """``table[..., prim]`` for a per-triangle table that is 0 off the emitter triangles: for a
+    few emitters by comparing ``prim`` with each (selects, no gather), else gathered."""
+    if lights.tri.shape[0] > vecmath.SELECT_MAX:
+        return vecmath.take(table, prim)
+    rows = vecmath.take(table, lights.tri)
+    value = jnp.zeros(table.shape[:-1] + prim.shape, table.dtype)
+    for i in range(lights.tri.shape[0]):
+        value = jnp.where(prim == lights.tri[i], rows[..., i:i + 1], value)
+    return value
+
+
+def hit_emission(lights: Lights, tris, surface, direction):
     """Radiance emitted by the hit surfaces back along ``-direction`` (one-sided: towards +ns)."""
     front = vecmath.dot(surface.ns, direction) < 0
-    return jnp.where(surface.valid & front, vecmath.take(tris.radiance, surface.prim), 0.0)
+    return jnp.where(surface.valid & front, _at_emitters(lights, tris.radiance, surface.prim), 0.0)
 
 
 def hit_emitter_pdf(lights: Lights, surface, direction, distance):
     """Solid-angle density with which NEE would have sampled the hit point (for MIS)."""
     cos_light = jnp.abs(vecmath.dot(surface.ng, direction))
-    pdf = lights.pmf_per_area[surface.prim] * distance ** 2 / jnp.where(cos_light > 0, cos_light, 1.0)
+    pdf = (_at_emitters(lights, lights.pmf_per_area, surface.prim) * distance ** 2
+           / jnp.where(cos_light > 0, cos_light, 1.0))
     return jnp.where(surface.valid & (cos_light > 0), pdf, 0.0)
 
 

@@ -99,9 +99,9 @@ def power_heuristic(pdf_a, pdf_b):
     return jnp.where(denominator > 0, a2 / jnp.where(denominator > 0, denominator, 1.0), 0.0)
 
 
-def _emission(tris, s, d, env_radiance):
+def _emission(lt, tris, s, d):
     """Radiance ``[3, N]`` found along ``d``: the hit area light's, or the environment's."""
-    return jnp.where(s.valid, lights.hit_emission(tris, s, d), env_radiance[:, None])
+    return jnp.where(s.valid, lights.hit_emission(lt, tris, s, d), lt.env_radiance[:, None])
 
 
 def _local_frame(tris, s, d):
@@ -144,7 +144,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
 
     # Emission found by the sampled direction: a hit area light, or the environment on a miss.
     show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
-    emitted = vecmath.once(_emission, tris, s, d, lt.env_radiance)
+    emitted = vecmath.once(_emission, lt, tris, s, d)
     mis_weighted = jnp.zeros((n,), bool)
     w_emit = 1.0
     if settings.nee:
@@ -240,16 +240,17 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     """One bounce of the live paths only: they are packed first, so it runs on the
     ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail.
 
-    A ``scan`` over the chunks reads each from the (read-only) batch and stacks the new
-    chunks as its output, so no chunk write copies the whole batch; the tally and the
-    vertex records are its carry (a chunk's `records.BounceRecord` is written after the
-    ``cond`` that skips dead chunks; a skipped chunk records nothing)."""
+    A loop over the chunks reads each from the (read-only) batch and writes the new chunk
+    into fresh buffers, in place since they alias nothing (stacking the chunks as a ``scan``
+    output instead costs a transpose of the whole batch per field); the tally and the vertex
+    records are carried too (a chunk's `records.BounceRecord` is written after the ``cond``
+    that skips dead chunks; a skipped chunk records nothing and is copied through)."""
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
 
-    def chunk(carry, c):
-        tally, rec = carry
+    def chunk(c, carry):
+        tally, rec, new = carry
         lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
                  for f in _LANE_FIELDS}
         sub = state._replace(tally=tally, records=None, **lanes)
@@ -263,13 +264,12 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
                                           lambda sub: (sub.tally, nothing, lanes), sub)
         if bounce is not None:
             rec = records.add_bounce(rec, bounce, c * CHUNK)
-        return (tally, rec), out
+        new = {f: jax.lax.dynamic_update_slice_in_dim(new[f], out[f], c * CHUNK, axis=-1) for f in new}
+        return tally, rec, new
 
-    (tally, rec), out = jax.lax.scan(chunk, (state.tally, state.records),
-                                     jnp.arange(count, dtype=jnp.int32))
-    # [count, ..., CHUNK] -> [..., N]
-    out = {f: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n) for f, x in out.items()}
-    return _compact(state._replace(depth=state.depth + 1, tally=tally, records=rec, **out))
+    new = {f: jnp.zeros_like(getattr(state, f)) for f in _LANE_FIELDS}
+    tally, rec, new = jax.lax.fori_loop(0, count, chunk, (state.tally, state.records, new))
+    return _compact(state._replace(depth=state.depth + 1, tally=tally, records=rec, **new))
 
 
 def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None):
