@@ -8,7 +8,7 @@ from scipy import stats as sps
 
 from jaxppg.guiding import directions, sdtree, splat
 from jaxppg.guiding.refine import build, push_down, refine
-from test_sdtree import TEST_CONFIG, host_cell, install, random_dtree
+from test_sdtree import TEST_CONFIG, host_cell, install, leaf_cells, random_dtree
 
 
 def uniform_tree():
@@ -153,6 +153,19 @@ def test_directional_box_equals_brute_force_overlaps_on_a_mixed_tree():
         expect[cell] = np.sum(energy * overlap(fu, fu + side, lu, lu + h) * ov_v / side ** 2)
     np.testing.assert_allclose(got, expect, rtol=1e-4, atol=1e-5 * energy.sum() / len(boxes))
     assert np.sum(expect) == pytest.approx(np.sum(energy), rel=1e-9)
+
+
+def test_footprint_side_is_the_leaf_quadrants_exactly_down_to_depth_20():
+    """The box footprint's side, 2^-depth of the leaf quadrant, is exact at every depth (the
+    cell arithmetic of the box filter relies on dyadic sides; XLA's exp2 is off at 13, 15+)."""
+    c, sums, d = random_dtree(np.random.default_rng(3), chain=True)
+    tree = install(sdtree.new(np.zeros(3), np.ones(3), TEST_CONFIG), [(c, sums, d)])
+    cells = np.array(leaf_cells(c, sums))
+    centre = np.stack([cells[:, 0] + cells[:, 2] / 2, cells[:, 1] + cells[:, 2] / 2])
+    _, _, depth = splat._dir_leaf(tree.sampling, jnp.zeros(cells.shape[0], jnp.int32),
+                                  jnp.asarray(centre, jnp.float32))
+    np.testing.assert_array_equal(np.asarray(splat._side(depth), np.float64), cells[:, 2])
+    assert cells[:, 2].min() == 2.0 ** -20
 
 
 # ---------------------------------------------------------------- stochastic == box in expectation

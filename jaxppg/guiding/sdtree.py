@@ -313,7 +313,7 @@ def square_pdf(pool, root, uv):
     slot = leaf_quadrant(pool, root, uv)
     total = jnp.sum(pool.sums[root], axis=1)
     share = pool.sums.reshape(-1)[slot] / jnp.where(total > 0, total, 1.0)
-    return jnp.where(total > 0, jnp.exp2(2.0 * pool.depth[slot >> 2].astype(jnp.float32)) * share, 0.0)
+    return jnp.where(total > 0, jnp.ldexp(share, 2 * pool.depth[slot >> 2]), 0.0)   # exact 4^d
 
 
 def square_sample(pool, root, u):

@@ -74,7 +74,7 @@ def _dir_leaf(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
 
 
 def _side(depth):
-    return jnp.exp2(-depth.astype(jnp.float32))
+    return jnp.ldexp(jnp.float32(1.0), -depth)   # 2^-depth, exact (XLA's exp2 is not)
 
 
 def _add_quadrant(sums, node, q, energy, active):
