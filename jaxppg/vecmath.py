@@ -63,16 +63,17 @@ SELECT_MAX = 8   # tables up to this long are read by selects, not gathers
 
 
 def take(table, index):
-    """``table[..., index]`` for a ``[T]`` or ``[K, T]`` table and ``index [N]`` (clamped into
-    range), gathered row by row: XLA on CPU gathers ``[K, T]`` columns as ``[N, K]`` and
-    leaves the result in a transposed layout, which makes every consumer of the ``[K, N]``
-    value strided (measured 2x slower than K ``[N]`` gathers; a flat ``[K, N]`` gather of
-    ``k T + index``, 2x too). A table of at most `SELECT_MAX` entries is read by a chain of
-    selects instead, fused into one pass (a gather costs ~2.4 ns per index on CPU)."""
+    """``table[..., index]`` for a ``[T]`` or ``[K, T]`` table and ``index`` in [0, T) (past
+    the end: the last entry), gathered row by row: XLA on CPU gathers ``[K, T]`` columns as
+    ``[N, K]`` and leaves the result in a transposed layout, which makes every consumer of
+    the ``[K, N]`` value strided (measured 2x slower than K ``[N]`` gathers; a flat ``[K, N]``
+    gather of ``k T + index``, 2x too). A table of at most `SELECT_MAX` entries is read by a
+    chain of selects instead, fused into one pass (a gather costs ~2.4 ns per index on CPU)."""
     if table.shape[-1] <= SELECT_MAX:
-        value = jnp.broadcast_to(table[..., :1], table.shape[:-1] + index.shape)
+        entry = lambda i: table[..., i].reshape(table.shape[:-1] + (1,) * index.ndim)
+        value = jnp.broadcast_to(entry(0), table.shape[:-1] + index.shape)
         for i in range(1, table.shape[-1]):
-            value = jnp.where(index >= i, table[..., i:i + 1], value)
+            value = jnp.where(index >= i, entry(i), value)
         return value
     if table.ndim == 1:
         return table[index]

@@ -23,3 +23,13 @@ def test_sincos_2pi_matches_numpy():
     c, s = (np.asarray(a, np.float64) for a in vecmath.sincos_2pi(jnp.asarray(u)))
     phi = 2 * np.pi * u.astype(np.float64)
     assert np.max(np.abs(c - np.cos(phi))) < 2e-7 and np.max(np.abs(s - np.sin(phi))) < 2e-7
+
+
+def test_take_by_selects_equals_the_gather():
+    rng = np.random.default_rng(1)
+    for size in (1, 3, vecmath.SELECT_MAX, vecmath.SELECT_MAX + 1):
+        table = jnp.asarray(rng.normal(size=(3, size)), jnp.float32)
+        index = jnp.asarray(rng.integers(0, size + 2, (5, 7)), jnp.int32)   # beyond the end: clamped
+        want = np.asarray(table)[:, np.clip(np.asarray(index), 0, size - 1)]
+        np.testing.assert_array_equal(np.asarray(vecmath.take(table, index)), want)
+        np.testing.assert_array_equal(np.asarray(vecmath.take(table[0], index)), want[0])
