@@ -12,9 +12,10 @@ shared, so compare rows of one run) and the compile seconds of both queries, the
 brute-force / BVH crossover against triangle count that sets ``BRUTE_MAX_TRIS``.
 
 Variant labels: ``unroll U`` triangles per brute-force loop iteration; ``pP`` rays per
-packet, ``leafL`` triangles per leaf, ``slots/D`` one packet slot per D packets
-(``lock-step``: all packets at once, no refills), ``8 ordered layouts`` front-to-back
-node orders per direction octant (see ``jaxppg/accel/build.py`` and ``traverse.py``).
+packet, ``leafL`` most triangles per leaf, ``slots/D`` one packet slot per D packets
+(``lock-step``: all packets at once, no refills), ``refillR`` steps between slot refills,
+``8 ordered layouts`` front-to-back node orders per direction octant (see
+``jaxppg/accel/build.py`` and ``traverse.py``).
 
     .venv/bin/python benchmarks/traversal.py          # a minute or two
     .venv/bin/python benchmarks/traversal.py --full   # more variants and the 80k scene
@@ -94,25 +95,27 @@ def measure(fn, accel, o, d, tmax, repeats=3):
 def variants(full):
     """(label, build_bvh options) alternatives to compare; the first two are the defaults."""
     v = [("brute unroll 8", dict(method="brute")),
-         ("bvh p8 leaf1 slots/16", dict(method="bvh"))]
+         ("bvh p8 leaf4 slots/16 refill12", dict(method="bvh"))]
     if full:
         v += [("brute unroll 1", dict(method="brute", unroll=1)),
-              ("bvh p16 leaf1 slots/16", dict(method="bvh", packet=16)),
-              ("bvh p4 leaf1 slots/16", dict(method="bvh", packet=4)),
-              ("bvh p1 leaf1 slots/16", dict(method="bvh", packet=1)),
-              ("bvh p8 leaf4 slots/16", dict(method="bvh", leaf_size=4)),
-              ("bvh p8 leaf1 slots/16 8 ordered layouts", dict(method="bvh", layouts=8)),
-              ("bvh p8 leaf1 slots/4", dict(method="bvh", slot_div=4)),
-              ("bvh p8 leaf1 slots/64", dict(method="bvh", slot_div=64)),
-              ("bvh p8 leaf1 lock-step", dict(method="bvh", slot_div=1))]
+              ("bvh p16 leaf4 slots/16 refill12", dict(method="bvh", packet=16)),
+              ("bvh p4 leaf4 slots/16 refill12", dict(method="bvh", packet=4)),
+              ("bvh p1 leaf4 slots/16 refill12", dict(method="bvh", packet=1)),
+              ("bvh p8 leaf1 slots/16 refill12", dict(method="bvh", leaf_size=1)),
+              ("bvh p8 leaf8 slots/16 refill12", dict(method="bvh", leaf_size=8)),
+              ("bvh p8 leaf4 slots/16 refill12 8 ordered layouts", dict(method="bvh", layouts=8)),
+              ("bvh p8 leaf4 slots/4 refill12", dict(method="bvh", slot_div=4)),
+              ("bvh p8 leaf4 slots/64 refill12", dict(method="bvh", slot_div=64)),
+              ("bvh p8 leaf4 slots/16 refill4", dict(method="bvh", refill=4)),
+              ("bvh p8 leaf4 lock-step", dict(method="bvh", slot_div=1))]
     return v
 
 
 def crossover(n=16384):
     """Bounce-ray closest-hit Mrays/s of brute force and BVH against triangle count."""
     print("\ncrossover (bounce rays, closest hit):")
-    for sub in range(0, 5):
-        ball = trimesh.creation.icosphere(subdivisions=sub, radius=0.35)
+    for rings in (4, 8, 12, 16, 20, 24, 32, 52):
+        ball = trimesh.creation.uv_sphere(radius=0.35, count=[rings, rings])
         v = np.concatenate([np.stack(scene("cornell"), 1), ball.vertices[ball.faces]]).astype(np.float32)
         tris = [v[:, k] for k in range(3)]
         o, d = bounce_rays(tris, n)
@@ -130,7 +133,7 @@ def main():
     ap.add_argument("--rays", type=int, default=1 << 16)
     args = ap.parse_args()
     print(f"device: {jax.devices()[0].device_kind}, {args.rays} rays per batch")
-    print(f"{'scene':8s} {'T':>6s} {'variant':40s} {'rays':7s} {'closest':>9s} {'any-hit':>9s} "
+    print(f"{'scene':8s} {'T':>6s} {'variant':48s} {'rays':7s} {'closest':>9s} {'any-hit':>9s} "
           f"{'compile s':>9s}")
     for name in ["cornell", "5k"] + (["80k"] if args.full else []):
         tris = scene(name)
@@ -147,7 +150,7 @@ def main():
                 tmax = np.full(n, np.inf, np.float32)
                 closest, c1 = measure(intersect, accel, o, d, tmax)
                 anyhit, c2 = measure(occluded, accel, o, d, tmax)
-                print(f"{name:8s} {ntri:6d} {label:40s} {kind:7s} {closest:9.3f} {anyhit:9.3f} "
+                print(f"{name:8s} {ntri:6d} {label:48s} {kind:7s} {closest:9.3f} {anyhit:9.3f} "
                       f"{c1 + c2:9.1f}", flush=True)
     crossover()
 

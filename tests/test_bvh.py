@@ -174,6 +174,25 @@ def test_degenerate_triangles_never_hit(method):
 
 
 @pytest.mark.parametrize("method", METHODS)
+def test_no_hit_where_tmax_is_not_positive(method):
+    """0 < t < tmax: rays whose tmax is 0 or negative (dead lanes, unusable shadow rays)
+    neither hit nor are occluded, and the others in their packets are unaffected."""
+    rng = np.random.default_rng(8)
+    tris = soup(rng, 1000 if method == "bvh" else 100)
+    o, d = random_rays(rng, 1024)
+    tmax = np.where(rng.uniform(size=1024) < 0.5, np.inf, rng.choice([0.0, -1.0, -np.inf], 1024))
+    tmax = tmax.astype(np.float32)
+    accel, _ = build_bvh(*tris, method=method)
+    hit = jax.jit(intersect)(accel, o, d, tmax)
+    occ = np.asarray(jax.jit(occluded)(accel, o, d, tmax))
+    off = tmax <= 0
+    assert np.all(np.asarray(hit.prim)[off] == -1) and not occ[off].any()
+    best = reference(*tris, o, d, np.full(1024, np.inf))[0].min(1)[~off]
+    np.testing.assert_allclose(np.asarray(hit.t)[~off], best, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(occ[~off], np.isfinite(best))
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_empty_scene(method):
     empty = [np.zeros((0, 3), np.float32)] * 3
     accel, order = build_bvh(*empty, method=method)
@@ -226,14 +245,42 @@ def test_sah_build_invariants():
         np.testing.assert_array_equal(boxes, boxes0)
 
 
-@pytest.mark.parametrize("layouts", [1, 8])
-def test_layouts_agree(layouts):
+@pytest.mark.parametrize("layouts,leaf_size", [(1, 1), (8, 1), (1, 4), (8, 4)])
+def test_layouts_and_leaf_sizes_agree(layouts, leaf_size):
     rng = np.random.default_rng(9)
     tris = soup(rng, 200)
     o, d = random_rays(rng, 1500)
-    accel, _ = build_bvh(*tris, method="bvh", layouts=layouts)
-    assert accel.nodes.shape[0] == layouts * (2 * 200 - 1)           # leaf size 1: 2T - 1 nodes
-    check_closest(tris, o, d, np.full(1500, np.inf, np.float32), "bvh", layouts=layouts)
+    accel, _ = build_bvh(*tris, method="bvh", layouts=layouts, leaf_size=leaf_size)
+    tree = build_tree(*tris, leaf_size=leaf_size, layouts=layouts)
+    # One row per interior node and one per triangle (leaves have no row of their own).
+    assert accel.rows.shape[0] == layouts * (np.sum(tree.count[0] == 0) + 200)
+    check_closest(tris, o, d, np.full(1500, np.inf, np.float32), "bvh", layouts=layouts,
+                  leaf_size=leaf_size)
+
+
+@pytest.mark.parametrize("leaf_size", [1, 3])
+def test_node_rows_are_a_threaded_box_hierarchy(leaf_size):
+    """In each layout the rows are depth-first: an interior row's subtree is the rows up to
+    its miss link, subtrees nest, every triangle has exactly one row (its own affine data),
+    inside the box of every interior row whose subtree holds it, and linked to the next row."""
+    rng = np.random.default_rng(4)
+    tris = soup(rng, 300)
+    accel, order = build_bvh(*tris, method="bvh", leaf_size=leaf_size, layouts=8)
+    verts = np.stack(tris, 1)[order]                                   # [T, 3, 3] in order
+    rows = np.asarray(accel.rows).reshape(8, -1, 16)
+    m = rows.shape[1]
+    for r in rows:
+        link, prim = r.view(np.int32)[:, 14], r.view(np.int32)[:, 15]
+        tri = np.flatnonzero(prim >= 0)
+        assert sorted(prim[tri].tolist()) == list(range(300))
+        np.testing.assert_array_equal(r[tri, :14], np.asarray(accel.tris)[prim[tri], :14])
+        np.testing.assert_array_equal(link[tri], tri + 1)
+        assert link[0] == m
+        for i in np.flatnonzero(prim < 0):
+            inside = np.arange(i + 1, link[i])
+            assert i < link[i] <= m and np.all(link[inside] <= link[i])
+            v = verts[prim[inside[prim[inside] >= 0]]].reshape(-1, 3)
+            assert len(v) and np.all(v >= r[i, :3]) and np.all(v <= r[i, 3:6])
 
 
 def test_auto_method_by_size():

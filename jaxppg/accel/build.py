@@ -5,8 +5,9 @@ boundary (``BINS`` equal-width bins of the centroid bounds per axis) minimising
 
     C_split = C_TRAV + (A_L n_L + A_R n_R) / A.
 
-A node becomes a leaf when ``n <= leaf_size`` (the packet traversal wants small leaves:
-every step pays for ``leaf_size`` triangle tests). Nodes of at most ``SMALL`` triangles
+A node becomes a leaf when ``n <= leaf_size`` (4 by default: a leaf of ``c`` triangles
+costs ``c`` traversal steps and no box test of its own; 1, 2, 4, 6 and 8 measured in
+``benchmarks/traversal.py``). Nodes of at most ``SMALL`` triangles
 (most of the nodes, little of the cost) are split at the centroid median of their widest
 axis, as are nodes whose centroids coincide: numpy costs ~0.3 ms per binned split.
 
@@ -16,6 +17,10 @@ stackless: at node ``i``, a ray that hits its box goes to ``i + 1`` (interior) a
 or after testing a leaf's triangles, to ``skip[i]``. Optionally eight such layouts, one per
 sign pattern of the ray direction, put the nearer child first (front-to-back order). Leaves own the contiguous range
 ``[first, first + count)`` of the reordered triangles; interior nodes have ``count = 0``.
+
+On the device (:func:`node_rows`) every node is one row of 16 floats: an interior node's
+box, or one triangle's affine rows (a leaf of ``c`` triangles becomes ``c`` consecutive
+rows, each linked to the next), so a traversal step gathers one row per packet.
 """
 from typing import NamedTuple
 
@@ -157,7 +162,40 @@ def _thread(k, lower, upper, axes, count):
     return np.asarray(seq), skip
 
 
-BRUTE_MAX_TRIS = 768  # measured crossover of brute force vs BVH (benchmarks/traversal.py)
+def node_rows(tree, tris):
+    """``float32 [K M', 16]`` device rows of ``tree`` (``K`` layouts of ``M'`` rows; ``tris``:
+    the :func:`triangle.affine_rows` in tree order).
+
+    Interior node: box ``lo`` (columns 0-2), ``hi`` (3-5), zeros. Leaf: one row per triangle,
+    its 14 affine columns. Columns 14 and 15 hold int32 bit patterns: the row to go to after
+    a missed box or a tested triangle (``M'`` = done), and the triangle index (-1 for an
+    interior node).
+    """
+    layouts = []
+    for k in range(tree.skip.shape[0]):
+        count, first = tree.count[k], tree.first[k]
+        width = np.maximum(count, 1)
+        start = np.concatenate([[0], np.cumsum(width)])        # start[M] = M' (done)
+        rows = np.zeros((start[-1], triangle.ROWS), np.float32)
+        ints = rows.view(np.int32)
+        inner = np.flatnonzero(count == 0)
+        rows[start[inner], :3] = tree.lo[k, inner]
+        rows[start[inner], 3:6] = tree.hi[k, inner]
+        ints[start[inner], 14] = start[tree.skip[k, inner]]
+        ints[start[inner], 15] = -1
+        leaves = np.flatnonzero(count > 0)
+        c = count[leaves]
+        node = np.repeat(leaves, c)                             # the leaf of each row
+        j = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)  # its triangle in the leaf
+        r = start[node] + j
+        rows[r, :14] = tris[first[node] + j, :14]
+        ints[r, 14] = r + 1                  # a leaf's miss link is the next position too
+        ints[r, 15] = first[node] + j
+        layouts.append(rows)
+    return np.concatenate(layouts)
+
+
+BRUTE_MAX_TRIS = 512  # measured crossover of brute force vs BVH (benchmarks/traversal.py)
 
 
 def degenerate(p0, p1, p2):
@@ -168,8 +206,8 @@ def degenerate(p0, p1, p2):
     return ~finite | ~(np.abs(np.nan_to_num(n)).max(1) > 0)
 
 
-def build_bvh(p0, p1, p2, method=None, unroll=8, leaf_size=1, layouts=1, packet=8,
-              slot_div=16, refill=4):
+def build_bvh(p0, p1, p2, method=None, unroll=8, leaf_size=4, layouts=1, packet=8,
+              slot_div=16, refill=12):
     """Build the :class:`~jaxppg.accel.traverse.Accel` of triangles ``p0, p1, p2 [T, 3]``.
 
     ``method``: ``"brute"``, ``"bvh"`` or ``None`` (brute force up to ``BRUTE_MAX_TRIS``
@@ -187,22 +225,17 @@ def build_bvh(p0, p1, p2, method=None, unroll=8, leaf_size=1, layouts=1, packet=
         raise ValueError(f"{n} triangles: at most 2^24 - 1 are supported (float32 hit records)")
     if method not in ("brute", "bvh"):
         raise ValueError(f"unknown accelerator method {method!r} (use 'brute' or 'bvh')")
-    lo = np.zeros((0, 8), np.float32)
-    links = np.zeros((0, 4), np.int32)
-    local = np.arange(n)
-    if method == "bvh" and n > 0:
+    tree = None
+    if method == "bvh" and n:
         tree = build_tree(p0[good], p1[good], p2[good], leaf_size, layouts)
-        local = tree.order
-        lo = np.concatenate([tree.lo, tree.hi, np.zeros(tree.lo.shape[:2] + (2,), np.float32)], 2)
-        links = np.stack([tree.skip, tree.first, tree.count, np.zeros_like(tree.skip)], 2)
-        lo, links = lo.reshape(-1, 8), links.reshape(-1, 4)
+    local = np.arange(n) if tree is None else tree.order
     order = np.concatenate([good[local], np.flatnonzero(bad)]).astype(np.int64)
     k = good[local]
     tris = (triangle.affine_rows(p0[k], p1[k], p2[k]) if n
             else np.zeros((0, triangle.ROWS), np.float32))
+    rows = np.zeros((0, triangle.ROWS), np.float32) if tree is None else node_rows(tree, tris)
     verts = np.concatenate([p0[good], p1[good], p2[good]])
     scale = float(np.abs(verts).max()) if n else 0.0
-    accel = Accel(jnp.asarray(tris), jnp.asarray(lo), jnp.asarray(links, jnp.int32),
-                  jnp.asarray(scale, jnp.float32), method, int(unroll), int(leaf_size),
-                  int(layouts), int(packet), int(slot_div), int(refill))
+    accel = Accel(jnp.asarray(tris), jnp.asarray(rows), jnp.asarray(scale, jnp.float32), method,
+                  int(unroll), int(layouts), int(packet), int(slot_div), int(refill))
     return accel, order

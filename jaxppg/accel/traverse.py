@@ -8,20 +8,22 @@ Two strategies, chosen when the accelerator is built (``Accel.method``, static):
   than the tree below several hundred triangles (``build.BRUTE_MAX_TRIS``, measured in
   ``benchmarks/traversal.py``).
 * ``"bvh"``: packet traversal of the threaded BVH of :mod:`jaxppg.accel.build`. Rays are
-  grouped in packets of ``Accel.packet`` consecutive rays; a packet shares one node pointer
-  (with ``layouts = 8``: in the layout ordered for its first ray's direction octant) and
-  visits node ``i``'s children iff *any* of its rays hits the box (slab test, culled by each
-  ray's current ``t``), else jumps to the miss link ``skip[i]``. Node and leaf data are
-  gathered once per packet (XLA CPU gathers cost a few ns per index and do not fuse), the
-  tests run on ``[S, P]`` blocks. A fixed set of ``S`` packet slots steps in lock-step in
-  one ``while_loop`` and finished slots are refilled from the queue of packets
+  grouped in packets of ``Accel.packet`` consecutive rays; a packet shares one row pointer
+  (with ``layouts = 8``: in the layout ordered for its first ray's direction octant). At an
+  interior node's row it goes on to the next row iff *any* of its rays hits the box (slab
+  test, culled by each ray's current ``t``), else to the miss link; at a triangle's row it
+  tests the triangle and goes to the row's link. One 16-float row is gathered per packet and
+  step (XLA CPU gathers cost about 1 ns per element and do not fuse), the tests run on
+  ``[S, P]`` blocks. A fixed set of ``S`` packet slots steps in lock-step (``refill`` steps
+  at a time) and finished slots are then refilled from the queue of packets
   (:func:`_persistent`), so slow packets never hold the whole batch back.
 
 Both carry only ``(t, prim)``, packed as one complex64 (:func:`_record`); barycentrics are
 recomputed once for the winning triangle.
 Any-hit sets a ray's ``t`` to -1 at its first hit, which fails every further box and
 triangle test for it; a packet whose rays all hit is done. Hits require ``0 < t < tmax``;
-a ray with ``d = 0`` hits nothing.
+a ray with ``d = 0`` hits nothing, and one with ``tmax <= 0`` starts with ``t = -1``, which
+fails every box test: the dead lanes of a compacted batch cost one step per packet.
 """
 import dataclasses
 from typing import NamedTuple
@@ -43,22 +45,19 @@ class Accel:
 
     tris:  float32 [T, 16] per-triangle affine rows (:func:`triangle.affine_rows`), in the
            order returned by ``build_bvh``.
-    nodes: float32 [K M, 8] box ``lo`` (3), ``hi`` (3), 2 zeros, for ``K = layouts``
-           depth-first layouts of ``M`` nodes (layout k = octant of the ray direction);
+    rows:  float32 [K M, 16] the BVH's node rows (:func:`build.node_rows`) for ``K = layouts``
+           depth-first layouts of ``M`` rows (layout k = octant of the ray direction);
            empty for brute force.
-    links: int32 [K M, 4]   miss link, first triangle, triangle count (0: interior), 0.
     scene_scale: float32 [] max |coordinate| over all vertices (edge tolerance).
     method: "brute" or "bvh"; unroll: brute-force triangles per loop iteration;
-    leaf_size: most triangles per leaf; layouts: 8 (ordered) or 1; packet: rays per packet; slot_div: packets / slots
+    layouts: 8 (ordered) or 1; packet: rays per packet; slot_div: packets / slots
     (at least 64 slots); refill: steps between slot refills. All static.
     """
     tris: jnp.ndarray
-    nodes: jnp.ndarray
-    links: jnp.ndarray
+    rows: jnp.ndarray
     scene_scale: jnp.ndarray
     method: str = dataclasses.field(metadata=dict(static=True))
     unroll: int = dataclasses.field(metadata=dict(static=True))
-    leaf_size: int = dataclasses.field(metadata=dict(static=True))
     layouts: int = dataclasses.field(metadata=dict(static=True))
     packet: int = dataclasses.field(metadata=dict(static=True))
     slot_div: int = dataclasses.field(metadata=dict(static=True))
@@ -121,36 +120,34 @@ def _inverse(d):
 
 
 def _step(accel, node, rays, rec, any_hit):
-    """One traversal step of packets at ``node [S]``: box test, leaf triangles, next node.
+    """One traversal step of packets at row ``node [S]``: box test or triangle test.
 
     ``rec [S, P]`` holds each ray's :func:`_record` of ``(t, prim)``."""
     o, d, inv, rs = rays
-    m = accel.nodes.shape[0] // accel.layouts
+    m = accel.rows.shape[0] // accel.layouts
     active = node < m
     k = jnp.minimum(node, m - 1)
     if accel.layouts == 8:          # the layout ordered for the packet's first ray
         k = k + m * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
                      + 4 * (d[2, :, 0] < 0))
-    box = accel.nodes[k][:, None, :]
-    lnk = accel.links[k]
-    t1 = [(box[..., a] - o[a]) * inv[a] for a in range(3)]
-    t2 = [(box[..., 3 + a] - o[a]) * inv[a] for a in range(3)]
+    row = accel.rows[k]
+    col = [row[:, c][:, None] for c in range(14)]
+    link = lax.bitcast_convert_type(row[:, 14], jnp.int32)
+    prim = lax.bitcast_convert_type(row[:, 15], jnp.int32)
+    leaf = prim >= 0
+    t = jnp.real(rec)
+    t1 = [(col[a] - o[a]) * inv[a] for a in range(3)]
+    t2 = [(col[3 + a] - o[a]) * inv[a] for a in range(3)]
     near = jnp.maximum(jnp.maximum(jnp.minimum(t1[0], t2[0]), jnp.minimum(t1[1], t2[1])),
                        jnp.maximum(jnp.minimum(t1[2], t2[2]), 0.0))
     far = jnp.minimum(jnp.minimum(jnp.maximum(t1[0], t2[0]), jnp.maximum(t1[1], t2[1])),
-                      jnp.minimum(jnp.maximum(t1[2], t2[2]), jnp.real(rec))) * BOX_SLACK
-    ray_in = near <= far
-    first, count = lnk[:, 1], lnk[:, 2]
-    for j in range(accel.leaf_size):
-        tid = jnp.minimum(first + j, accel.tris.shape[0] - 1)
-        row = accel.tris[tid][:, None, :]
-        m_rows = [row[..., c] for c in range(14)]
-        hit, th, _, _ = triangle.intersect(m_rows, o, d, rs, jnp.real(rec))
-        hit = hit & ray_in & (active & (j < count))[:, None]
-        th = jnp.full(th.shape, -1.0) if any_hit else th
-        rec = jnp.where(hit, _record(th, jnp.broadcast_to(tid[:, None], th.shape)), rec)
-    enter = jnp.any(ray_in, axis=1) & (count == 0)
-    node = jnp.where(active, jnp.where(enter, node + 1, lnk[:, 0]), node)
+                      jnp.minimum(jnp.maximum(t1[2], t2[2]), t)) * BOX_SLACK
+    hit, th, _, _ = triangle.intersect(col, o, d, rs, t)
+    hit = hit & (active & leaf)[:, None]
+    th = jnp.full(th.shape, -1.0) if any_hit else th
+    rec = jnp.where(hit, _record(th, jnp.broadcast_to(prim[:, None], th.shape)), rec)
+    enter = jnp.any(near <= far, axis=1) & ~leaf
+    node = jnp.where(active, jnp.where(enter, node + 1, link), node)
     if any_hit:
         node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), m, node)
     return node, rec
@@ -160,20 +157,23 @@ def _persistent(accel, rays, t0, any_hit):
     """Traverse ``Q`` packets (``rays``: o, d, 1/d ``[3, Q, P]`` and ray scale ``[Q, P]``;
     ``t0 [Q, P]``) with ``S`` packet *slots*; returns ``(t, prim)`` as ``[Q, P]``.
 
-    All slots step together; every ``accel.refill`` steps the finished slots write their
+    All slots take ``accel.refill`` steps together; then the finished slots write their
     results back and take the next packets of the queue (a prefix sum over finished slots
     numbers them), so the batch stays full of busy packets until the queue runs dry, and one
     ``while_loop`` (one compilation) serves any ray count.
     """
     q, p = t0.shape
-    m = accel.nodes.shape[0] // accel.layouts
+    m = accel.rows.shape[0] // accel.layouts
     s = min(q, max(64, q // accel.slot_div))
     start = _record(t0, jnp.full(t0.shape, -1, jnp.int32))
-    carry = (jnp.int32(0), jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
+    carry = (jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
              tuple(x[..., :s, :] for x in rays), start[:s], jnp.zeros((q + 1, p), start.dtype))
 
     def refill(c):
-        it, nxt, pid, node, slot, rec, out = c
+        nxt, pid, node, slot, rec, out = c
+        node, rec = lax.fori_loop(0, accel.refill,
+                                  lambda _, nr: _step(accel, *nr[:1], slot, nr[1], any_hit),
+                                  (node, rec))
         done = node >= m
         out = out.at[jnp.where(done, pid, q)].set(rec)     # row q collects the rest
         new = nxt + jnp.cumsum(done.astype(jnp.int32)) - 1
@@ -184,16 +184,9 @@ def _persistent(accel, rays, t0, any_hit):
         pid = jnp.where(done, jnp.where(take, new, q), pid)
         node = jnp.where(take, 0, node)
         nxt = jnp.minimum(nxt + jnp.sum(done.astype(jnp.int32)), q)
-        return it, nxt, pid, node, slot, rec, out
+        return nxt, pid, node, slot, rec, out
 
-    def body(c):
-        it, nxt, pid, node, slot, rec, out = c
-        node, rec = _step(accel, node, slot, rec, any_hit)
-        c = (it + 1, nxt, pid, node, slot, rec, out)
-        due = (it % accel.refill == accel.refill - 1) | ~jnp.any(node < m)
-        return lax.cond(due, refill, lambda c: c, c)
-
-    return _unpack(lax.while_loop(lambda c: jnp.any(c[2] < q), body, carry)[6][:q])
+    return _unpack(lax.while_loop(lambda c: jnp.any(c[1] < q), refill, carry)[5][:q])
 
 
 def _bvh(accel, o, d, rs, t, any_hit):
@@ -217,6 +210,7 @@ def intersect(accel: Accel, o, d, tmax) -> Hit:
     if accel.tris.shape[0] == 0:
         return Hit(jnp.full(t.shape, jnp.inf), jnp.full(t.shape, -1, jnp.int32),
                    jnp.zeros(t.shape), jnp.zeros(t.shape))
+    t = jnp.where(t > 0, t, -1.0)         # no hit possible: fails every box test at once
     o = jnp.asarray(o, jnp.float32)
     d = jnp.asarray(d, jnp.float32)
     rs = triangle.ray_scale(o, accel.scene_scale)
@@ -237,11 +231,13 @@ def _winner(tris, o, d, rs, t, prim):
 
 def occluded(accel: Accel, o, d, tmax):
     """``bool [N]``: some triangle is hit with ``0 < t < tmax``."""
-    t = jnp.maximum(jnp.asarray(tmax, jnp.float32), 0.0)     # t < 0 marks a hit
+    tmax = jnp.asarray(tmax, jnp.float32)
     if accel.tris.shape[0] == 0:
-        return jnp.zeros(t.shape, bool)
+        return jnp.zeros(tmax.shape, bool)
+    # t < 0 marks a hit; a ray with tmax <= 0 (no hit possible) starts as done.
+    t = jnp.where(tmax > 0, tmax, -1.0)
     o = jnp.asarray(o, jnp.float32)
     d = jnp.asarray(d, jnp.float32)
     rs = triangle.ray_scale(o, accel.scene_scale)
     run = _brute if accel.method == "brute" else _bvh
-    return run(accel, o, d, rs, t, True)[0] < 0
+    return (run(accel, o, d, rs, t, True)[0] < 0) & (tmax > 0)

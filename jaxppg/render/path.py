@@ -136,7 +136,8 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
                      state.depth, index)
     d = state.direction
-    hit = accel.intersect(scene.accel, state.origin, d, jnp.full((n,), jnp.inf))
+    # Dead lanes (the tail of a compacted batch) get tmax = 0: no traversal.
+    hit = accel.intersect(scene.accel, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
     rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
     s = vecmath.once(surface_at, tris, hit)
     keep = _keeps_records(settings, guide)
