@@ -7,9 +7,10 @@ boundary (``BINS`` equal-width bins of the centroid bounds per axis) minimising
 
 A node becomes a leaf when ``n <= leaf_size`` (4 by default: a leaf of ``c`` triangles
 costs ``c`` traversal steps and no box test of its own; 1, 2, 4, 6 and 8 measured in
-``benchmarks/traversal.py``). Nodes of at most ``SMALL`` triangles
-(most of the nodes, little of the cost) are split at the centroid median of their widest
-axis, as are nodes whose centroids coincide: numpy costs ~0.3 ms per binned split.
+``benchmarks/traversal.py``). Nodes of at most ``SMALL`` = 8 triangles are split at the
+centroid median of their widest axis, as are nodes whose centroids coincide: numpy costs
+~0.3 ms per binned split (measured on ~5k triangles: SAH down to 8 rather than 16 triangles
+traces bounce rays ~7% faster and builds in 0.35 s instead of 0.26 s; down to 4 is no faster).
 
 Layout: nodes in depth-first order with the first child at ``i + 1`` and a *miss link*
 ``skip[i]`` = the first node after ``i``'s subtree (``M`` = done). Traversal is then
@@ -32,7 +33,7 @@ from .traverse import Accel
 
 BINS = 16
 C_TRAV = 1.0
-SMALL = 16
+SMALL = 8
 
 
 class FlatTree(NamedTuple):
