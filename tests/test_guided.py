@@ -123,8 +123,9 @@ SLOW_AGREEMENT = ([("cornell-box", "improved", "kickstart"), ("cornell-box", "im
 
 
 # light reaching the floor only through glass: at 1024 spp the image mean's standard error is
-# 0.65–0.8 % (measured), too coarse to see a 2 % error
-SLOW_SPP = {"cornell-box-glass": 4096}
+# 0.65–0.8 % (measured), too coarse to see a 2 % error, and at 4096 spp still 0.40 % for
+# `paper` with NEE always (the bound is 0.40 %)
+SLOW_SPP = {"cornell-box-glass": 8192}
 
 
 @pytest.mark.slow

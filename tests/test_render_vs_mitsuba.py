@@ -22,7 +22,7 @@ CASES = {
     ("material-spheres", "always"): (1024, False),
     ("material-spheres", "never"): (2048, True),
     ("cornell-box-small-light", "always"): (1024, True),
-    ("cornell-box-small-light", "never"): (65536, True),
+    ("cornell-box-small-light", "never"): (262144, True),   # heavy tail: se 0.44 % at 65536
     ("cornell-box-glass", "always"): (16384, True),
     ("cornell-box-glass", "never"): (16384, True),
     ("cornell-box-metal", "always"): (4096, True),

@@ -169,10 +169,10 @@ def _persistent(accel, rays, t0, any_hit):
     carry = (jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
              tuple(x[..., :s, :] for x in rays), start[:s], jnp.zeros((q + 1, p), start.dtype))
 
-    def refill(c):
+    def steps_then_refill(c):
         nxt, pid, node, slot, rec, out = c
         node, rec = lax.fori_loop(0, accel.refill,
-                                  lambda _, nr: _step(accel, *nr[:1], slot, nr[1], any_hit),
+                                  lambda _, nr: _step(accel, nr[0], slot, nr[1], any_hit),
                                   (node, rec))
         done = node >= m
         out = out.at[jnp.where(done, pid, q)].set(rec)     # row q collects the rest
@@ -186,7 +186,7 @@ def _persistent(accel, rays, t0, any_hit):
         nxt = jnp.minimum(nxt + jnp.sum(done.astype(jnp.int32)), q)
         return nxt, pid, node, slot, rec, out
 
-    return _unpack(lax.while_loop(lambda c: jnp.any(c[1] < q), refill, carry)[5][:q])
+    return _unpack(lax.while_loop(lambda c: jnp.any(c[1] < q), steps_then_refill, carry)[5][:q])
 
 
 def _bvh(accel, o, d, rs, t, any_hit):
