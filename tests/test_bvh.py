@@ -252,8 +252,9 @@ def test_layouts_and_leaf_sizes_agree(layouts, leaf_size):
     o, d = random_rays(rng, 1500)
     accel, _ = build_bvh(*tris, method="bvh", layouts=layouts, leaf_size=leaf_size)
     tree = build_tree(*tris, leaf_size=leaf_size, layouts=layouts)
-    # One row per interior node and one per triangle (leaves have no row of their own).
-    assert accel.rows.shape[0] == layouts * (np.sum(tree.count[0] == 0) + 200)
+    # One row per interior node and one per triangle (leaves have no row of their own), and
+    # the done row.
+    assert accel.rows.shape[0] == layouts * (np.sum(tree.count[0] == 0) + 200 + 1)
     check_closest(tris, o, d, np.full(1500, np.inf, np.float32), "bvh", layouts=layouts,
                   leaf_size=leaf_size)
 
@@ -262,14 +263,17 @@ def test_layouts_and_leaf_sizes_agree(layouts, leaf_size):
 def test_node_rows_are_a_threaded_box_hierarchy(leaf_size):
     """In each layout the rows are depth-first: an interior row's subtree is the rows up to
     its miss link, subtrees nest, every triangle has exactly one row (its own affine data),
-    inside the box of every interior row whose subtree holds it, and linked to the next row."""
+    inside the box of every interior row whose subtree holds it, and linked to the next row;
+    the last row ends traversal (zeros, linked to itself)."""
     rng = np.random.default_rng(4)
     tris = soup(rng, 300)
     accel, order = build_bvh(*tris, method="bvh", leaf_size=leaf_size, layouts=8)
     verts = np.stack(tris, 1)[order]                                   # [T, 3, 3] in order
     rows = np.asarray(accel.rows).reshape(8, -1, 16)
-    m = rows.shape[1]
+    m = rows.shape[1] - 1
     for r in rows:
+        assert np.all(r[m, :14] == 0) and tuple(r[m].view(np.int32)[14:]) == (m, 0)
+        r = r[:m]
         link, prim = r.view(np.int32)[:, 14], r.view(np.int32)[:, 15]
         tri = np.flatnonzero(prim >= 0)
         assert sorted(prim[tri].tolist()) == list(range(300))

@@ -164,21 +164,23 @@ def _thread(k, lower, upper, axes, count):
 
 
 def node_rows(tree, tris):
-    """``float32 [K M', 16]`` device rows of ``tree`` (``K`` layouts of ``M'`` rows; ``tris``:
-    the :func:`triangle.affine_rows` in tree order).
+    """``float32 [K (M' + 1), 16]`` device rows of ``tree`` (``K`` layouts of ``M'`` node rows
+    and a done row; ``tris``: the :func:`triangle.affine_rows` in tree order).
 
     Interior node: box ``lo`` (columns 0-2), ``hi`` (3-5), zeros. Leaf: one row per triangle,
     its 14 affine columns. Columns 14 and 15 hold int32 bit patterns: the row to go to after
-    a missed box or a tested triangle (``M'`` = done), and the triangle index (-1 for an
-    interior node).
+    a missed box or a tested triangle, and the triangle index (-1 for an interior node). Row
+    ``M'`` is where traversal ends: a triangle row of zeros (its plane test never passes)
+    linked to itself, so a finished packet needs no mask.
     """
     layouts = []
     for k in range(tree.skip.shape[0]):
         count, first = tree.count[k], tree.first[k]
         width = np.maximum(count, 1)
         start = np.concatenate([[0], np.cumsum(width)])        # start[M] = M' (done)
-        rows = np.zeros((start[-1], triangle.ROWS), np.float32)
+        rows = np.zeros((start[-1] + 1, triangle.ROWS), np.float32)
         ints = rows.view(np.int32)
+        ints[-1, 14] = start[-1]                # the done row: never hits, links to itself
         inner = np.flatnonzero(count == 0)
         rows[start[inner], :3] = tree.lo[k, inner]
         rows[start[inner], 3:6] = tree.hi[k, inner]

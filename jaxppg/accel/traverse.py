@@ -124,12 +124,11 @@ def _step(accel, node, rays, rec, any_hit):
 
     ``rec [S, P]`` holds each ray's :func:`_record` of ``(t, prim)``."""
     o, d, inv, rs = rays
-    m = accel.rows.shape[0] // accel.layouts
-    active = node < m
-    k = jnp.minimum(node, m - 1)
+    done = accel.rows.shape[0] // accel.layouts - 1
+    k = node
     if accel.layouts == 8:          # the layout ordered for the packet's first ray
-        k = k + m * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
-                     + 4 * (d[2, :, 0] < 0))
+        k = k + (done + 1) * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
+                              + 4 * (d[2, :, 0] < 0))
     row = accel.rows[k]
     col = [row[:, c][:, None] for c in range(14)]
     link = lax.bitcast_convert_type(row[:, 14], jnp.int32)
@@ -142,14 +141,17 @@ def _step(accel, node, rays, rec, any_hit):
                        jnp.maximum(jnp.minimum(t1[2], t2[2]), 0.0))
     far = jnp.minimum(jnp.minimum(jnp.maximum(t1[0], t2[0]), jnp.maximum(t1[1], t2[1])),
                       jnp.minimum(jnp.maximum(t1[2], t2[2]), t)) * BOX_SLACK
+    enter = jnp.any(near <= far, axis=1) & ~leaf
+    node = jnp.where(enter, node + 1, link)
     hit, th, _, _ = triangle.intersect(col, o, d, rs, t)
-    hit = hit & (active & leaf)[:, None]
+    # `node >= 0` always holds: reading the new node orders this update after the node's,
+    # the other reader of the old t, so the record is updated in place (else XLA copies it
+    # every step: ~5% of a step, 8% of an any-hit traversal).
+    hit = hit & (leaf & (node >= 0))[:, None]
     th = jnp.full(th.shape, -1.0) if any_hit else th
     rec = jnp.where(hit, _record(th, jnp.broadcast_to(prim[:, None], th.shape)), rec)
-    enter = jnp.any(near <= far, axis=1) & ~leaf
-    node = jnp.where(active, jnp.where(enter, node + 1, link), node)
     if any_hit:
-        node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), m, node)
+        node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), done, node)
     return node, rec
 
 
@@ -163,7 +165,7 @@ def _persistent(accel, rays, t0, any_hit):
     ``while_loop`` (one compilation) serves any ray count.
     """
     q, p = t0.shape
-    m = accel.rows.shape[0] // accel.layouts
+    m = accel.rows.shape[0] // accel.layouts - 1    # the done row
     s = min(q, max(64, q // accel.slot_div))
     start = _record(t0, jnp.full(t0.shape, -1, jnp.int32))
     carry = (jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
