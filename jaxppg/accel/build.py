@@ -6,8 +6,8 @@ boundary (``BINS`` equal-width bins of the centroid bounds per axis) minimising
     C_split = C_TRAV + (A_L n_L + A_R n_R) / A.
 
 A node becomes a leaf when ``n <= leaf_size`` (4 by default: a leaf of ``c`` triangles
-costs ``c`` traversal steps and no box test of its own; 1, 2, 4, 6 and 8 measured in
-``benchmarks/traversal.py``). Nodes of at most ``SMALL`` = 8 triangles are split at the
+costs ``c`` traversal steps and no box test of its own; leaves of 1, 4 and 8 are compared
+in ``benchmarks/traversal.py --full``). Nodes of at most ``SMALL`` = 8 triangles are split at the
 centroid median of their widest axis, as are nodes whose centroids coincide: numpy costs
 ~0.3 ms per binned split (measured on ~5k triangles: SAH down to 8 rather than 16 triangles
 traces bounce rays ~7% faster and builds in 0.35 s instead of 0.26 s; down to 4 is no faster).
