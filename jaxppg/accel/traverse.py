@@ -124,10 +124,10 @@ def _step(accel, node, rays, rec, any_hit):
 
     ``rec [S, P]`` holds each ray's :func:`_record` of ``(t, prim)``."""
     o, d, inv, rs = rays
-    done = accel.rows.shape[0] // accel.layouts - 1
+    end = accel.rows.shape[0] // accel.layouts - 1      # the done row of each layout
     k = node
     if accel.layouts == 8:          # the layout ordered for the packet's first ray
-        k = k + (done + 1) * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
+        k = k + (end + 1) * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
                               + 4 * (d[2, :, 0] < 0))
     row = accel.rows[k]
     col = [row[:, c][:, None] for c in range(14)]
@@ -151,7 +151,7 @@ def _step(accel, node, rays, rec, any_hit):
     th = jnp.full(th.shape, -1.0) if any_hit else th
     rec = jnp.where(hit, _record(th, jnp.broadcast_to(prim[:, None], th.shape)), rec)
     if any_hit:
-        node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), done, node)
+        node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), end, node)
     return node, rec
 
 
@@ -165,7 +165,7 @@ def _persistent(accel, rays, t0, any_hit):
     ``while_loop`` (one compilation) serves any ray count.
     """
     q, p = t0.shape
-    m = accel.rows.shape[0] // accel.layouts - 1    # the done row
+    end = accel.rows.shape[0] // accel.layouts - 1    # the done row
     s = min(q, max(64, q // accel.slot_div))
     start = _record(t0, jnp.full(t0.shape, -1, jnp.int32))
     carry = (jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
@@ -176,7 +176,7 @@ def _persistent(accel, rays, t0, any_hit):
         node, rec = lax.fori_loop(0, accel.refill,
                                   lambda _, nr: _step(accel, nr[0], slot, nr[1], any_hit),
                                   (node, rec))
-        done = node >= m
+        done = node >= end
         out = out.at[jnp.where(done, pid, q)].set(rec)     # row q collects the rest
         new = nxt + jnp.cumsum(done.astype(jnp.int32)) - 1
         take = done & (new < q)
