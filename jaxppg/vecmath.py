@@ -90,6 +90,21 @@ def live_first(mask):
     return jnp.zeros(n, jnp.int32).at[pos].set(lane, unique_indices=True)
 
 
+def pow2(k):
+    """2^k as float32 for int32 ``k`` in [−126, 127], exact: the exponent bits written directly
+    (``jnp.ldexp`` lowers to a power on XLA's CPU backend, ~15 ns per element)."""
+    return jax.lax.bitcast_convert_type((k + 127) << 23, jnp.float32)
+
+
+def hash32(x):
+    """A 32-bit integer hash with full avalanche (Wellons' "lowbias32"), on uint32 arrays."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
 def sincos_2pi(u):
     """``(cos 2πu, sin 2πu)`` for ``u`` in [0, 1], as vectorisable polynomials (XLA's CPU
     sin and cos cost ~4 ns each): with q = round(4u) and x = (4u − q) π/2 ∈ [−π/4, π/4],

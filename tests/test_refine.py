@@ -24,15 +24,19 @@ def depth_histogram(pool):
 
 
 def check_pool_valid(pool):
-    """Children in range, each non-root node has exactly one parent, ``up`` and depths agree."""
+    """Children in range, each non-root node has exactly one parent, ``up``, depths and
+    corners agree (a child's square is its quadrant of the parent's)."""
     n = int(pool.count)
-    child, up, depth = (np.asarray(a) for a in (pool.child, pool.up, pool.depth))
+    child, up, depth, corner = (np.asarray(a) for a in (pool.child, pool.up, pool.depth, pool.corner))
     assert np.all(child[n:] == -1) and np.all(child[:n] < n)
     c = child[:n].ravel()
     pos = np.nonzero(c >= 0)[0]
     assert np.unique(c[pos]).size == pos.size
     np.testing.assert_array_equal(up[c[pos]], pos)
     np.testing.assert_array_equal(depth[c[pos]], depth[pos // 4] + 1)
+    offset = np.stack([pos & 1, (pos >> 1) & 1]) * np.ldexp(1.0, -depth[pos // 4])
+    np.testing.assert_array_equal(corner[:, c[pos]], corner[:, pos // 4] + offset)
+    np.testing.assert_array_equal(corner[:, :n][:, up[:n] < 0], 0.0)
     assert depth[:n].max() <= 20
 
 

@@ -64,6 +64,7 @@ def install(tree, dtrees):
     sums = np.zeros((d_cap, 4), np.float32)
     up = np.full(d_cap, -1, np.int32)
     depth = np.zeros(d_cap, np.int32)
+    corner = np.zeros((2, d_cap), np.float32)
     leaves = np.nonzero(np.asarray(sdtree.is_leaf(tree)))[0]
     roots = np.zeros(tree.s_child.shape[0], np.int32)
     off = 0
@@ -74,12 +75,13 @@ def install(tree, dtrees):
         depth[off:off + n] = d
         for a in range(n):
             for i in range(4):
-                if c[a, i] >= 0:
+                if c[a, i] >= 0:       # children come after their parents
                     up[off + c[a, i]] = 4 * (off + a) + i
+                    corner[:, off + c[a, i]] = corner[:, off + a] + np.array([i & 1, i >> 1]) * 0.5 ** d[a]
         roots[leaf] = off
         off += n
     pool = DTreePool(jnp.asarray(child), jnp.asarray(sums), jnp.asarray(up), jnp.asarray(depth),
-                     jnp.int32(off))
+                     jnp.asarray(corner), jnp.int32(off))
     weight = np.zeros(tree.s_child.shape[0], np.float32)
     weight[leaves] = 1.0
     return tree._replace(sampling=pool, samp_root=jnp.asarray(roots),

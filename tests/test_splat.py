@@ -155,6 +155,30 @@ def test_directional_box_equals_brute_force_overlaps_on_a_mixed_tree():
     assert np.sum(expect) == pytest.approx(np.sum(energy), rel=1e-9)
 
 
+@pytest.mark.parametrize("trees, sf, df", [("spatial", "box", "nearest"), ("directional", "nearest", "box")])
+def test_records_split_over_many_chunks_splat_the_same(monkeypatch, trees, sf, df):
+    """Chunking is bookkeeping: 2000 records (some without energy, some invalid) in chunks of
+    128 records and walks of 32 cells splat what one chunk does (box filters, whose walks
+    cross chunk and leaf borders)."""
+    tree = split_tree(extra=(7, 12)) if trees == "spatial" else _mixed_dir_tree()
+    rng = np.random.default_rng(9)
+    n = 2000
+    x = rng.uniform(0.0, 1.0, (3, n))
+    w = dirs_at(_border_heavy(rng, n, 2))
+    value = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(0.5, 2.0, n))
+    weight = np.where(rng.random(n) < 0.1, -1.0, 1.0)
+    args = (jnp.asarray(x, jnp.float32), w, jnp.asarray(value, jnp.float32),
+            jnp.asarray(weight, jnp.float32), jax.random.PRNGKey(0), sf, df)
+    whole, rej = splat._record.__wrapped__(tree, *args)
+    monkeypatch.setattr(splat, "CHUNK", 128)
+    monkeypatch.setattr(splat, "WALK_CHUNK", 32)
+    parts, rej_parts = splat._record.__wrapped__(tree, *args)
+    assert int(rej) == int(rej_parts) == int(np.sum(weight < 0))
+    np.testing.assert_allclose(parts.build_weight, whole.build_weight, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(parts.building.sums, whole.building.sums, rtol=1e-5, atol=1e-6)
+    assert float(jnp.sum(whole.building.sums)) == pytest.approx(np.sum(value[weight > 0]), rel=1e-5)
+
+
 def test_footprint_side_is_the_leaf_quadrants_exactly_down_to_depth_20():
     """The box footprint's side, 2^-depth of the leaf quadrant, is exact at every depth (the
     cell arithmetic of the box filter relies on dyadic sides; XLA's exp2 is off at 13, 15+)."""

@@ -26,6 +26,10 @@ def load(path, payload_like=None):
     """Read a tree written by :func:`save`; ``payload_like`` gives the payload's pytree
     structure (default: the α learner's, :class:`~jaxppg.guiding.alpha.LeafState`)."""
     with np.load(path) as z:
+        missing = [k for k in _TREE_FIELDS + tuple(f"{name}.{f}" for name in ("sampling", "building")
+                                                   for f in _POOL_FIELDS) if k not in z.files]
+        if missing:
+            raise JaxppgError(f"{path}: not an SD-tree saved by this version (no {', '.join(missing)})")
         fields = {f: jnp.asarray(z[f]) for f in _TREE_FIELDS}
         pools = {name: DTreePool(*(jnp.asarray(z[f"{name}.{f}"]) for f in _POOL_FIELDS))
                  for name in ("sampling", "building")}

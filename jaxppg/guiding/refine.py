@@ -143,14 +143,16 @@ def rebuild_dtrees(tree, rho):
     ref_sums = jnp.zeros((cap, 4), jnp.float32).at[r].set(src_sums, mode="drop")
     total = jnp.zeros((cap,), jnp.float32).at[r].set(jnp.sum(src_sums, axis=1), mode="drop")
     depth = jnp.zeros((cap,), jnp.int32).at[r].set(1, mode="drop")
+    corner = jnp.zeros((2, cap), jnp.float32)
     child = jnp.full((cap, 4), -1, jnp.int32)
     up = jnp.full((cap,), -1, jnp.int32)
     count = jnp.sum(leaf).astype(jnp.int32)
     slot = jnp.tile(jnp.arange(4, dtype=jnp.int32), chunk)
+    slot_offset = jnp.stack([slot & 1, slot >> 1]).astype(jnp.float32)   # quadrant corners, in sides
 
     def nodes(lvl, lo, hi, st):
         """Quadrants of nodes [lo, lo + chunk) ∩ [lo, hi) at depth ``lvl`` get their children."""
-        child, up, depth, ref, ref_sums, total, count, dropped = st
+        child, up, depth, corner, ref, ref_sums, total, count, dropped = st
         parent = lo + jnp.repeat(jnp.arange(chunk, dtype=jnp.int32), 4)
         rows = lambda a: jax.lax.dynamic_slice_in_dim(a, lo, chunk)
         c_ref, c_sums, c_total = rows(ref), rows(ref_sums), rows(total)
@@ -169,25 +171,27 @@ def rebuild_dtrees(tree, rho):
         child = jax.lax.dynamic_update_slice_in_dim(child, c_child, lo, 0)
         up = up.at[tgt].set(4 * parent + slot, mode="drop")
         depth = depth.at[tgt].set(lvl + 1, mode="drop")
+        parent_corner = jnp.repeat(jax.lax.dynamic_slice_in_dim(corner, lo, chunk, axis=1), 4, axis=1)
+        corner = corner.at[:, tgt].set(parent_corner + jnp.ldexp(slot_offset, -lvl), mode="drop")
         ref = ref.at[tgt].set(rc, mode="drop")
         ref_sums = ref_sums.at[tgt].set(new_sums, mode="drop")
         total = total.at[tgt].set(jnp.repeat(c_total, 4), mode="drop")
         count = count + jnp.sum(ok).astype(jnp.int32)
         dropped = dropped + jnp.sum(want & ~ok).astype(jnp.int32)
-        return child, up, depth, ref, ref_sums, total, count, dropped
+        return child, up, depth, corner, ref, ref_sums, total, count, dropped
 
     def level(lvl, carry):
         lo, st = carry
-        hi = st[6]                       # the nodes at depth lvl are [lo, count)
+        hi = st[7]                       # the nodes at depth lvl are [lo, count)
         steps = (hi - lo + chunk - 1) // chunk
         st = jax.lax.fori_loop(0, steps, lambda j, st: nodes(lvl, lo + j * chunk, hi, st), st)
         return hi, st
 
-    st = (child, up, depth, ref, ref_sums, total, count, jnp.int32(0))
-    _, (child, up, depth, _, _, _, count, dropped) = jax.lax.fori_loop(
+    st = (child, up, depth, corner, ref, ref_sums, total, count, jnp.int32(0))
+    _, (child, up, depth, corner, _, _, _, count, dropped) = jax.lax.fori_loop(
         1, MAX_DIR_DEPTH, level, (jnp.int32(0), st))
     pool = DTreePool(child=child[:d_cap], sums=jnp.zeros((d_cap, 4), jnp.float32), up=up[:d_cap],
-                     depth=depth[:d_cap], count=count)
+                     depth=depth[:d_cap], corner=corner[:, :d_cap], count=count)
     return tree._replace(building=pool, build_root=build_root), dropped
 
 

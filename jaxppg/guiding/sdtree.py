@@ -12,8 +12,9 @@ Directional trees (D-trees). Two node pools of equal capacity D, ``sampling`` an
 u >= 1/2 and bit 1 for v >= 1/2 (coordinates rescaled into the quadrant at each level).
 ``child[n, i]`` is the node subdividing quadrant i (-1: a leaf quadrant) and ``sums[n, i]`` the
 energy recorded in quadrant i (in a building tree, an inner quadrant's sum is energy still
-to be spread uniformly over its subtree: `refine.push_down`). ``up[n] = 4 * parent + slot`` (-1 for a root) and ``depth[n]``
-(root = 1; a node at depth d has quadrants of side 2^-d; depth <= :data:`MAX_DIR_DEPTH`).
+to be spread uniformly over its subtree: `refine.push_down`). ``up[n] = 4 * parent + slot`` (-1 for a root), ``depth[n]``
+(root = 1; a node at depth d has quadrants of side 2^-d; depth <= :data:`MAX_DIR_DEPTH`) and
+``corner[:, n]``, the lower corner (u, v) of the node's square (exact dyadic numbers).
 Every spatial leaf ``l`` owns the D-trees rooted at ``samp_root[l]`` and ``build_root[l]``,
 with statistical weights ``samp_weight[l]`` / ``build_weight[l]``. The two children of a
 spatial split share their parent's sampling tree (it is read-only until the next build).
@@ -23,10 +24,10 @@ p(u, v) = prod over the levels of 4 s_i / (s_0 + s_1 + s_2 + s_3) (0 where s_i =
 steradian p / 4π (:mod:`~jaxppg.guiding.directions`). In a built tree an inner quadrant's sum
 is its child's total, so the product telescopes to 4^d s / Σ s_root for the leaf quadrant
 (depth d, sum s) holding (u, v), which :func:`square_pdf` evaluates. A leaf whose sampling tree has no
-energy or no weight is uniform, 1 / 4π. :func:`sample` warps ``u[2, N]`` hierarchically: at
-each level one of the two numbers, alternately, picks the quadrant by the cumulative shares
-s_0, s_0 + s_1, ... of Σ s and is rescaled into the share picked; in the leaf quadrant
-reached, both numbers place the point uniformly.
+energy or no weight is uniform, 1 / 4π. :func:`sample` descends choosing quadrant q with
+probability s_q / Σ s at each level, then places the point uniformly in the leaf quadrant
+reached (PPG-SPEC §1); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
+(one per level, two for the placement), so that the descent carries nothing but the node.
 
 Payload. ``payload`` is any pytree of arrays with leading dimension S (by default
 :class:`~jaxppg.guiding.alpha.LeafState`: θ = 0 and fresh Adam state); a spatial split
@@ -53,7 +54,7 @@ class SDTreeConfig(NamedTuple):
     """Capacities (Python ints). Defaults fit the bundled small scenes.
 
     ``spatial_capacity``: S-tree nodes (leaves <= (S + 1) / 2); ``dir_capacity``: nodes in
-    each of the two D-tree pools (all leaves together); 40 bytes per node and pool.
+    each of the two D-tree pools (all leaves together); 48 bytes per node and pool.
     """
     spatial_capacity: int = 4095
     dir_capacity: int = 2 ** 19
@@ -65,6 +66,7 @@ class DTreePool(NamedTuple):
     sums: jax.Array    # float32 [D, 4]
     up: jax.Array      # int32 [D]
     depth: jax.Array   # int32 [D]
+    corner: jax.Array  # float32 [2, D]
     count: jax.Array   # int32 [] nodes in use
 
 
@@ -93,7 +95,7 @@ def empty_pool(capacity):
                      sums=jnp.zeros((capacity, 4), jnp.float32),
                      up=jnp.full((capacity,), -1, jnp.int32),
                      depth=jnp.zeros((capacity,), jnp.int32).at[0].set(1),
-                     count=jnp.int32(1))
+                     corner=jnp.zeros((2, capacity), jnp.float32), count=jnp.int32(1))
 
 
 def default_payload(spatial_capacity):
@@ -190,112 +192,58 @@ def leaf_index(tree, x):
     return leaf, lo, hi
 
 
-def _is_built(tree, leaf):
-    """The leaf's sampling tree has energy and weight (otherwise it samples uniformly)."""
-    root_sum = jnp.sum(tree.sampling.sums[tree.samp_root[leaf]], axis=-1)
-    return (root_sum > 0) & (tree.samp_weight[leaf] > 0)
+def _cells(uv):
+    """Square coordinates as 2^MAX_DIR_DEPTH-bit integers (exact for uv in [0, 1))."""
+    return (uv * float(1 << MAX_DIR_DEPTH)).astype(jnp.uint32)
 
 
-def quadrant(uv):
-    """Quadrant index of square coordinates and the coordinates rescaled into it."""
-    hi = uv >= 0.5
-    return hi[0].astype(jnp.int32) + 2 * hi[1].astype(jnp.int32), jnp.where(hi, 2.0 * uv - 1.0, 2.0 * uv)
+def lane_seed(u):
+    """One uint32 per lane from the two numbers ``u [2, N]``: their bits, hashed."""
+    bits = jax.lax.bitcast_convert_type(u, jnp.uint32)
+    return vecmath.hash32(bits[0] ^ vecmath.hash32(bits[1]))
 
 
-def _pick(q, values):
-    """``values[q]`` per lane for a quadrant index ``q [N]`` and four ``[N]`` values."""
-    v0, v1, v2, v3 = values
-    return jnp.where(q >= 2, jnp.where(q == 3, v3, v2), jnp.where(q == 1, v1, v0))
+def stream_uniform(seed, k):
+    """Uniform k (a scalar) of the lanes' streams, in [0, 1) with 24 bits: H(seed ⊕ H(k + 1)) / 2^32."""
+    salt = vecmath.hash32(jnp.asarray(k, jnp.uint32) + jnp.uint32(1))
+    return (vecmath.hash32(seed ^ salt) >> 8).astype(jnp.float32) * (2.0 ** -24)
 
 
-TAIL_FRACTION = 8   # the last levels of a descent run packed into N / TAIL_FRACTION lanes
+def drawn_quadrant(s, r):
+    """The quadrant drawn with probability s_q / Σ s by the uniform ``r``, for the four sums
+    ``s``: how many of the cumulative sums s_0, s_0 + s_1, s_0 + s_1 + s_2 reach r Σ s (one
+    followed only by empty quadrants counts as never reached, so an empty one is never drawn)."""
+    s0, s1, s2, s3 = s
+    t = r * (s0 + s1 + s2 + s3)
+    never = jnp.float32(np.inf)
+    return ((t >= jnp.where(s1 + s2 + s3 > 0, s0, never)).astype(jnp.int32)
+            + (t >= jnp.where(s2 + s3 > 0, s0 + s1, never))
+            + (t >= jnp.where(s3 > 0, s0 + s1 + s2, never)))
 
 
-class _Walk(NamedTuple):
-    node: jax.Array      # [N] current node
-    xi: jax.Array        # [2, N] the sample (sampling lanes) or point, rescaled into the node
-    origin: jax.Array    # [2, N] lower corner of the node's region
-    size: jax.Array      # [N] its side
-    factor: jax.Array    # [N] density of the quadrants taken so far
-    active: jax.Array    # [N] bool: still descending
-    sampling: jax.Array  # [N] bool
+def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=None):
+    """Flat index ``4 n + q`` of the quadrant ending a descent from the D-trees at ``root [N]``.
 
-
-def _descend(pool, w: _Walk) -> _Walk:
-    """One level of `square_walk` for the active lanes."""
-    sums, child = pool.sums.reshape(-1), pool.child.reshape(-1)
-    b = 4 * w.node
-    sq = [sums[b + i] for i in range(4)]
-    tot = sq[0] + sq[1] + sq[2] + sq[3]
-    inv = jnp.where(tot > 0, 1.0 / jnp.where(tot > 0, tot, 1.0), 0.0)
-    # cumulative shares; a threshold past which only empty quadrants lie is never reached
-    c1 = jnp.where(sq[1] + sq[2] + sq[3] > 0, sq[0] * inv, 2.0)
-    c2 = jnp.where(sq[2] + sq[3] > 0, (sq[0] + sq[1]) * inv, 2.0)
-    c3 = jnp.where(sq[3] > 0, (sq[0] + sq[1] + sq[2]) * inv, 2.0)
-    drawn = (w.xi[0] >= c1).astype(jnp.int32) + (w.xi[0] >= c2) + (w.xi[0] >= c3)
-    point_q, point_x = quadrant(w.xi)
-    q = jnp.where(w.sampling, drawn, point_q)
-    share = _pick(q, sq) * inv
-    f = 4.0 * share
-    rescaled = (w.xi[0] - _pick(q, (0.0, c1, c2, c3))) / jnp.where(share > 0, share, 1.0)
-    warped = jnp.stack([w.xi[1], jnp.clip(rescaled, 0.0, ONE_MINUS)])   # swap: alternate
-    half = 0.5 * w.size
-    step = jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * half
-    ch = child[b + q]
-    on = w.active
-    active = on & (ch >= 0) & (f > 0)
-    return _Walk(node=jnp.where(active, ch, w.node),
-                 xi=jnp.where(on, jnp.where(w.sampling, warped, point_x), w.xi),
-                 origin=jnp.where(on, w.origin + step, w.origin),
-                 size=jnp.where(on, half, w.size), factor=jnp.where(on, w.factor * f, w.factor),
-                 active=active, sampling=w.sampling)
-
-
-def square_walk(pool, root, x, sampling):
-    """One descent through the D-trees at ``root [N]``, per lane either warping or evaluating.
-
-    Where ``sampling`` holds, ``x [2, N]`` is a uniform sample warped hierarchically (see the
-    module docstring); elsewhere it is the point ``uv`` whose density is wanted. Either way each
-    level multiplies the density by 4 s_q / Σ s for the quadrant q taken, so sampling a
-    direction and evaluating another share one loop. Returns ``(uv [2, N], p_square [N])``:
-    the warped point (sampling lanes) or ``x`` itself, and the density there.
-
-    Most lanes end after a few levels while a few descend into deep subtrees, so once at
-    most N / `TAIL_FRACTION` lanes are active they are packed into that many lanes, which
-    finish the descent, and are written back."""
-    n = root.shape[0]
-    tail = max(1, n // TAIL_FRACTION)
-    w = _Walk(node=root, xi=x, origin=jnp.zeros((2, n), jnp.float32),
-              size=jnp.ones(n, jnp.float32), factor=jnp.ones(n, jnp.float32),
-              active=jnp.ones(n, bool), sampling=sampling)
-    w = jax.lax.while_loop(lambda w: jnp.sum(w.active, dtype=jnp.int32) > tail,
-                           lambda w: _descend(pool, w), w)
-    lanes = vecmath.live_first(w.active)[:tail]
-    packed = jax.tree.map(lambda a: vecmath.take(a, lanes), w)
-    packed = jax.lax.while_loop(lambda w: jnp.any(w.active), lambda w: _descend(pool, w), packed)
-    w = jax.tree.map(lambda a, b: a.at[..., lanes].set(b, unique_indices=True), w, packed)
-    top = jnp.nextafter(w.origin + w.size, 0.0)
-    return jnp.where(sampling, jnp.minimum(w.origin + w.size * w.xi, top), x), w.factor
-
-
-def leaf_quadrant(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
-    """Flat index ``4 n + q`` of the leaf quadrant holding ``uv [2, N]`` in the D-trees at
-    ``root``, or with ``depth_limit`` (scalar or ``[N]``) of the quadrant holding it whose node
-    is the deepest at most that deep.
-
-    A while loop over depth whose only state is one int32 per lane: the node of a lane still
-    descending (>= 0), or −1 − (4 n + q) once it is done. The quadrant at level i is binary
-    digit i + 1 of u and of v, read from the coordinates scaled to 2^MAX_DIR_DEPTH-bit
-    integers (exact for uv in [0, 1)), so nothing else is carried (one kernel per level)."""
+    A lane follows the point with integer coordinates ``cells [2, N]`` (`_cells`): the
+    quadrant at level i is binary digit i + 1 of u and of v. Where ``drawing [N]`` holds it
+    draws instead: at level i the quadrant of the node's sums s picked by `drawn_quadrant`
+    with ``stream_uniform(seed, i)`` (probability s_q / Σ s). It stops in a leaf quadrant, or
+    with ``depth_limit`` (scalar or ``[N]``) in the quadrant of the deepest node at most that
+    deep. A while loop over depth whose only state is one int32 per lane: the node while
+    descending (>= 0), −1 − (4 n + q) once done, so each level is one kernel."""
     bits = MAX_DIR_DEPTH
-    cells = (uv * float(1 << bits)).astype(jnp.uint32)
     child = pool.child.reshape(-1)
 
     def body(s):
         code, i = s
+        node = jnp.maximum(code, 0)
         shift = (bits - 1 - i).astype(jnp.uint32)
         q = (((cells[0] >> shift) & 1) + 2 * ((cells[1] >> shift) & 1)).astype(jnp.int32)
-        slot = 4 * jnp.maximum(code, 0) + q
+        if drawing is not None:
+            row = pool.sums[node]
+            drawn = drawn_quadrant([row[:, k] for k in range(4)], stream_uniform(seed, i))
+            q = jnp.where(drawing, drawn, q)
+        slot = 4 * node + q
         ch = child[slot]
         down = (ch >= 0) & (i + 2 <= depth_limit)           # the child's depth is i + 2
         return jnp.where(code >= 0, jnp.where(down, ch, -1 - slot), code), i + 1
@@ -304,41 +252,86 @@ def leaf_quadrant(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
     return -1 - code
 
 
-def square_pdf(pool, root, uv):
-    """Density on the unit square of the (built) D-trees at ``root [N]`` at ``uv [2, N]``.
+def leaf_quadrant(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
+    """Flat index ``4 n + q`` of the leaf quadrant holding ``uv [2, N]`` in the D-trees at
+    ``root``, or with ``depth_limit`` of the quadrant holding it whose node is the deepest at
+    most that deep (`descend`)."""
+    return descend(pool, root, _cells(uv), depth_limit)
 
-    In a built tree an inner quadrant's sum is its child node's total, so the product over
-    the levels telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root for the leaf quadrant of
-    sum s at depth d (`leaf_quadrant`)."""
-    slot = leaf_quadrant(pool, root, uv)
-    total = jnp.sum(pool.sums[root], axis=1)
+
+def _square_density(pool, root, slot):
+    """``(p, has_energy)``: the density on the square in leaf quadrant ``slot`` of the built
+    D-trees at ``root``. An inner quadrant's sum is its child node's total, so the product
+    over the levels telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root (depth d, sum s)."""
+    r = pool.sums[root]
+    total = r[:, 0] + r[:, 1] + r[:, 2] + r[:, 3]
     share = pool.sums.reshape(-1)[slot] / jnp.where(total > 0, total, 1.0)
-    return jnp.where(total > 0, jnp.ldexp(share, 2 * pool.depth[slot >> 2]), 0.0)   # exact 4^d
+    return jnp.where(total > 0, share * vecmath.pow2(2 * pool.depth[slot >> 2]), 0.0), total > 0
+
+
+def _place(pool, slot, seed):
+    """A point uniform in leaf quadrant ``slot`` (its lower corner from the node's ``corner``),
+    by the stream uniforms that follow the levels'."""
+    node, q = slot >> 2, slot & 3
+    side = vecmath.pow2(-pool.depth[node])
+    lo = vecmath.take(pool.corner, node) + jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * side
+    r = jnp.stack([stream_uniform(seed, MAX_DIR_DEPTH + k) for k in range(2)])
+    return jnp.minimum(lo + side * r, jnp.nextafter(lo + side, 0.0))
+
+
+def square_pdf(pool, root, uv):
+    """Density on the unit square of the (built) D-trees at ``root [N]`` at ``uv [2, N]``."""
+    return _square_density(pool, root, leaf_quadrant(pool, root, uv))[0]
 
 
 def square_sample(pool, root, u):
-    """Hierarchical warp of ``u [2, N]`` through the D-trees at ``root``: ``(uv[2,N], p_square[N])``."""
-    return square_walk(pool, root, u, jnp.ones(root.shape, bool))
+    """A point drawn from the (built) D-trees at ``root`` with the lane seeds of ``u [2, N]``:
+    ``(uv [2, N], p_square [N])``."""
+    seed = lane_seed(u)
+    slot = descend(pool, root, jnp.zeros(u.shape, jnp.uint32), seed=seed,
+                   drawing=jnp.ones(root.shape, bool))
+    return _place(pool, slot, seed), _square_density(pool, root, slot)[0]
+
+
+def _leaf_trees(tree, leaf):
+    """The leaves' sampling roots and whether they hold statistical weight."""
+    return tree.samp_root[leaf], tree.samp_weight[leaf] > 0
 
 
 @jax.jit
 def pdf(tree, leaf, w):
-    """Solid-angle density ``[N]`` of the leaves' sampling D-trees at unit directions ``w [3, N]``."""
-    p = square_pdf(tree.sampling, tree.samp_root[leaf], to_square(w))
-    return jnp.where(_is_built(tree, leaf), p, 1.0) * INV_FOUR_PI
+    """Solid-angle density ``[N]`` of the leaves' sampling D-trees at unit directions ``w [3, N]``
+    (uniform, 1 / 4π, where a leaf's tree has no energy or no weight)."""
+    root, weighted = vecmath.once(_leaf_trees, tree, leaf)
+    uv = vecmath.once(to_square, w)
+    p, has_energy = _square_density(tree.sampling, root, leaf_quadrant(tree.sampling, root, uv))
+    return jnp.where(has_energy & weighted, p, 1.0) * INV_FOUR_PI
 
 
 @jax.jit
 def sample_or_pdf(tree, leaf, u, w, sampling):
     """Per lane, a direction drawn with ``u [2, N]`` (where ``sampling``) or the given ``w [3, N]``,
-    and the leaf's solid-angle density of it: ``(w [3, N], pdf [N])``, in one descent."""
+    and the leaf's solid-angle density of it: ``(w [3, N], pdf [N])``, in one descent.
+
+    Drawing follows the module docstring's rule with independent uniforms per level, from a
+    counter-based hash seeded by the bits of ``u`` (`lane_seed`, `stream_uniform`): the
+    same distribution as the reference's warp of one (u, v) pair, and the descent carries
+    only the node. A leaf without a learned distribution maps ``u`` itself (uniform)."""
     u = jnp.clip(u, 0.0, ONE_MINUS)
-    built = _is_built(tree, leaf)
-    uv, p = square_walk(tree.sampling, tree.samp_root[leaf], jnp.where(sampling, u, to_square(w)),
-                        sampling)
-    uv = jnp.where(built[None, :], uv, u)
-    return (jnp.where(sampling, from_square(uv), w),
-            jnp.where(built, p, 1.0) * INV_FOUR_PI)
+    pool = tree.sampling
+    root, weighted = vecmath.once(_leaf_trees, tree, leaf)
+    given = vecmath.once(to_square, w)
+    seed = vecmath.once(lane_seed, u)
+    slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling)
+
+    def finish(slot):
+        p, has_energy = _square_density(pool, root, slot)
+        built = has_energy & weighted
+        drawn = jnp.where(built[None, :], _place(pool, slot, seed), u)
+        return jnp.where(sampling, drawn, given), jnp.where(built, p, 1.0) * INV_FOUR_PI
+
+    uv, p = vecmath.once(finish, slot)
+    return jnp.where(sampling, from_square(uv), w), p
 
 
 @jax.jit

@@ -55,8 +55,8 @@ from .directions import ONE_MINUS, to_square
 from .sdtree import MAX_DIR_DEPTH, leaf_of, leaf_quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
-CHUNK = 1 << 12   # records per chunk of an energy splat
-WALK_CHUNK = 1 << 10  # cells per chunk of directional box-filter walks
+CHUNK = 1 << 16   # records per chunk of an energy splat
+WALK_CHUNK = 1 << 12  # cells per chunk of directional box-filter walks
 # lower-corner offsets of the four quadrants (u bit, v bit), in units of the quadrant side
 _QUADRANT_BITS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
 
@@ -74,7 +74,7 @@ def _dir_leaf(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
 
 
 def _side(depth):
-    return jnp.ldexp(jnp.float32(1.0), -depth)   # 2^-depth, exact (XLA's exp2 is not)
+    return vecmath.pow2(-depth)   # 2^-depth
 
 
 def _add_quadrant(sums, node, q, energy, active):
@@ -93,7 +93,7 @@ def _dir_footprint(uv, size):
 def _dir_cells(pool, root, f, depth):
     """The 2 x 2 block of cells of side s = 2^-depth (the footprint's own level) that the
     footprint ``[f, f + s]²`` can overlap, as ``[4, N]`` lanes: the overlap area, and the
-    deepest node quadrant containing the cell — ``(node, q, lower corner, child)``: a leaf
+    deepest node quadrant containing the cell — ``(node, q, child)``: a leaf
     quadrant as large as the cell or larger (``child < 0``), or the cell itself, refined
     (``child ≥ 0``)."""
     s = _side(depth)
@@ -102,59 +102,50 @@ def _dir_cells(pool, root, f, depth):
     area = _overlap(f[0], f[0] + s, lo[0], lo[0] + s) * _overlap(f[1], f[1] + s, lo[1], lo[1] + s)
     centre = jnp.stack([lo[0], lo[1] - jnp.floor(lo[1])]) + 0.5 * s    # v wrapped into [0, 1)
     centre = jnp.clip(centre.reshape(2, -1), 0.0, ONE_MINUS)            # (u > 1: no overlap)
-    node, q, d = _dir_leaf(pool, jnp.tile(root, 4), centre, jnp.tile(depth, 4))
-    side = _side(d)
-    qlo = jnp.floor(centre / side) * side                              # exact: dyadic
+    node, q, _ = _dir_leaf(pool, jnp.tile(root, 4), centre, jnp.tile(depth, 4))
     ch = pool.child[node, q]
-    return area, node.reshape(4, -1), q.reshape(4, -1), qlo.reshape(2, 4, -1), ch.reshape(4, -1)
+    return area, node.reshape(4, -1), q.reshape(4, -1), ch.reshape(4, -1)
 
 
-def _dir_walk(pool, start, lo, f, s, energy, active):
-    """Splat the part of the footprint ``[f, f + s]²`` (wrapping in v) inside the subtree of
-    node ``start`` (a cell of side ``s``, lower corner ``lo``): a stackless depth-first walk that
-    enters only the nodes the footprint partly overlaps, one step per node entered or left.
-    Entering a node splats into all its overlapped leaf quadrants and all its wholly covered
-    inner quadrants at once (the latter hold it for their subtree, see `refine.push_down`);
-    then the walk descends into the first partly overlapped child node at a slot >= `slot`,
-    or leaves the node (to the parent, resuming after this node's slot)."""
+def _dir_walk(pool, start, f, s, energy, active):
+    """Splat the part of the footprint ``[f, f + s]²`` inside the subtree of node ``start``
+    (a cell of side ``s``; ``f`` in v taken within 1/2 of the cell, so that no wrap is left): a
+    stackless depth-first walk that enters only the nodes the footprint partly overlaps, one
+    step per node entered or left. Entering a node splats into all its overlapped leaf
+    quadrants and all its wholly covered inner quadrants at once (the latter hold it for their
+    subtree, see `refine.push_down`); then the walk descends into the first partly overlapped
+    child node at a slot >= `slot`, or leaves the node (to the parent, resuming after this
+    node's slot). A lane's whole state is one int32, 16 node + 2 slot + entered (−1: done),
+    the node's square coming from the pool's corners and depths."""
     inv_area = 1.0 / (s * s)
-    bits = _QUADRANT_BITS
 
-    # state: sums, node, its lower corner and side, next slot to consider, entered?, done
+    def quadrants(code):
+        """Per quadrant of the lane's node (``[4, N]`` each): overlap, child, wholly covered."""
+        node = jnp.maximum(code, 0) >> 4
+        lo = vecmath.take(pool.corner, node)
+        h = vecmath.pow2(-pool.depth[node])                        # quadrant side
+        ov_u = [_overlap(f[0], f[0] + s, lo[0] + i * h, lo[0] + (i + 1) * h) for i in (0, 1)]
+        ov_v = [_overlap(f[1], f[1] + s, lo[1] + i * h, lo[1] + (i + 1) * h) for i in (0, 1)]
+        ov = jnp.stack([ov_u[k & 1] * ov_v[k >> 1] for k in range(4)])
+        covered = jnp.stack([(ov_u[k & 1] >= h) & (ov_v[k >> 1] >= h) for k in range(4)])  # exact: dyadic
+        return ov, pool.child[node].T, covered
+
     def body(st):
-        sums, node, lo, size, slot, entered, done = st
-        h = 0.5 * size
-        clo = lo[:, None, :] + bits[:, :, None] * h                 # [2, 4, N]
-        ov_u = _overlap(f[0], f[0] + s, clo[0], clo[0] + h)
-        ov_v = (_overlap(f[1], f[1] + s, clo[1], clo[1] + h)
-                + _overlap(f[1] + 1.0, f[1] + 1.0 + s, clo[1], clo[1] + h)
-                + _overlap(f[1] - 1.0, f[1] - 1.0 + s, clo[1], clo[1] + h))
-        ov = ov_u * ov_v                                            # [4, N]
-        ch = pool.child[node].T                                     # [4, N]
-        covered = (ov_u >= h) & (ov_v >= h)         # exact: corners and sides are dyadic
+        sums, code = st
+        done = code < 0
+        node, slot, entered = jnp.maximum(code, 0) >> 4, (code >> 1) & 7, (code & 1) == 1
+        ov, ch, covered = quadrants(code)
         emit = (~done & ~entered)[None, :] & (ov > 0) & ((ch < 0) | covered)
         sums = _add_quadrant(sums, node[None, :], jnp.arange(4)[:, None], energy * ov * inv_area, emit)
         cand = (ov > 0) & (ch >= 0) & ~covered & (jnp.arange(4)[:, None] >= slot[None, :])
         has = jnp.any(cand, axis=0) & ~done
-        j = jnp.argmax(cand, axis=0).astype(jnp.int32)
-        nxt = jnp.take_along_axis(ch, j[None, :], axis=0)[0]
-        leave = ~done & ~has
-        finish = leave & (node == start)
-        rise = leave & ~finish
+        nxt = jnp.take_along_axis(ch, jnp.argmax(cand, axis=0)[None, :], axis=0)[0]
         up = pool.up[node]
-        pslot = up & 3
-        poff = jnp.stack([pslot & 1, pslot >> 1]).astype(jnp.float32) * size
-        jlo = lo + jnp.stack([j & 1, j >> 1]).astype(jnp.float32) * h
-        node_n = jnp.where(has, nxt, jnp.where(rise, up >> 2, node))
-        lo_n = jnp.where(has, jlo, jnp.where(rise, lo - poff, lo))
-        size_n = jnp.where(has, h, jnp.where(rise, 2.0 * size, size))
-        slot_n = jnp.where(has, 0, jnp.where(rise, pslot + 1, slot))
-        entered_n = jnp.where(has, False, entered | rise)
-        return sums, node_n, lo_n, size_n, slot_n, entered_n, done | finish
+        rise = ~done & ~has & (node != start)
+        return sums, jnp.where(has, 16 * nxt, jnp.where(rise, 16 * (up >> 2) + 2 * ((up & 3) + 1) + 1, -1))
 
-    n = start.shape[0]
-    init = (pool.sums, start, lo, s, jnp.zeros(n, jnp.int32), jnp.zeros(n, bool), ~active)
-    return pool._replace(sums=jax.lax.while_loop(lambda st: jnp.any(~st[6]), body, init)[0])
+    init = (pool.sums, jnp.where(active, 16 * start, -1))
+    return pool._replace(sums=jax.lax.while_loop(lambda st: jnp.any(st[1] >= 0), body, init)[0])
 
 
 def _dir_box(pool, root, uv, energy, active):
@@ -167,19 +158,20 @@ def _dir_box(pool, root, uv, energy, active):
     _, _, depth = _dir_leaf(pool, root, uv)
     s = _side(depth)
     f = _dir_footprint(uv, s)
-    area, node, q, qlo, ch = _dir_cells(pool, root, f, depth)
+    area, node, q, ch = _dir_cells(pool, root, f, depth)
     covered = area >= s * s
     sums = _add_quadrant(pool.sums, node, q, energy * area / (s * s),
                          active & (area > 0) & ((ch < 0) | covered))
     walk = (active & (area > 0) & (ch >= 0) & ~covered).reshape(-1)    # [4N] cell lanes
     record = jnp.arange(walk.shape[0], dtype=jnp.int32) % root.shape[0]
     size = min(WALK_CHUNK, walk.shape[0])
-    (start, lo, record), count = _pack(walk, (ch.reshape(-1), qlo.reshape(2, -1), record), size)
+    (start, record), count = _pack(walk, (ch.reshape(-1), record), size)
 
     def chunk(c, live, pool):
-        rec = _lanes(record, c, size)
-        return _dir_walk(pool, _lanes(start, c, size), _lanes(lo, c, size), f[:, rec], s[rec],
-                         energy[rec], live)
+        rec, cell = _lanes(record, c, size), _lanes(start, c, size)
+        fu, fv = f[0, rec], f[1, rec]
+        fv = fv + jnp.round(pool.corner[1, cell] - fv)          # the copy of v's wrap at the cell
+        return _dir_walk(pool, cell, jnp.stack([fu, fv]), s[rec], energy[rec], live)
 
     return _over_chunks(count, size, chunk, pool._replace(sums=sums))
 

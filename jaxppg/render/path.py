@@ -68,15 +68,6 @@ class _State(NamedTuple):
     index: Optional[jnp.ndarray] = None   # [N] uint32 path ids (RNG counter); None: 0..N-1
 
 
-def _hash32(x):
-    """A 32-bit integer hash with full avalanche (Wellons' "lowbias32"), on uint32 arrays."""
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
-
-
 def _uniforms(seed, depth, index, dims):
     """``[dims, N]`` uniforms in [0, 1) for bounce ``depth``: a counter-based hash of the path
     ids ``index [N]`` (uint32), keyed per (seed, depth, dimension).
@@ -87,8 +78,8 @@ def _uniforms(seed, depth, index, dims):
     cheaper on the CPU than threefry.
     """
     counter = (depth * dims).astype(jnp.uint32) + jnp.arange(1, dims + 1, dtype=jnp.uint32)
-    salt = _hash32(seed ^ _hash32(counter))[:, None]
-    bits = _hash32(_hash32(index[None, :] ^ salt) + salt)
+    salt = vecmath.hash32(seed ^ vecmath.hash32(counter))[:, None]
+    bits = vecmath.hash32(vecmath.hash32(index[None, :] ^ salt) + salt)
     return (bits >> 8).astype(jnp.float32) * (2.0 ** -24)
 
 
