@@ -179,6 +179,26 @@ def test_records_split_over_many_chunks_splat_the_same(monkeypatch, trees, sf, d
     assert float(jnp.sum(whole.building.sums)) == pytest.approx(np.sum(value[weight > 0]), rel=1e-5)
 
 
+@pytest.mark.parametrize("sf, df", [("nearest", "nearest"), ("stochastic", "box"), ("box", "nearest")])
+def test_given_leaves_splat_as_looked_up_ones(sf, df):
+    """``leaf=`` (what the guided trace knows) replaces the lookups and changes nothing else;
+    and it is what is used: given another leaf, a nearest splat lands there."""
+    tree = split_tree(extra=(7, 12))
+    rng = np.random.default_rng(4)
+    n = 500
+    x = jnp.asarray(rng.uniform(0.0, 1.0, (3, n)), jnp.float32)
+    w = dirs_at(rng.random((2, n)))
+    value, weight = jnp.asarray(rng.uniform(0.5, 2.0, n), jnp.float32), jnp.ones(n)
+    key = jax.random.PRNGKey(3)
+    leaf = sdtree.leaf_index(tree, x)[0]
+    looked_up, _ = splat.record(tree, x, w, value, weight, key, sf, df)
+    given, _ = splat.record(tree, x, w, value, weight, key, sf, df, leaf=leaf)
+    np.testing.assert_array_equal(given.build_weight, looked_up.build_weight)
+    np.testing.assert_array_equal(given.building.sums, looked_up.building.sums)
+    elsewhere, _ = splat.record(tree, x, w, value, weight, key, leaf=jnp.full(n, leaf[0]))
+    assert float(elsewhere.build_weight[leaf[0]]) == pytest.approx(n)
+
+
 def test_footprint_side_is_the_leaf_quadrants_exactly_down_to_depth_20():
     """The box footprint's side, 2^-depth of the leaf quadrant, is exact at every depth (the
     cell arithmetic of the box filter relies on dyadic sides; XLA's exp2 is off at 13, 15+)."""

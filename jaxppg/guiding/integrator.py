@@ -56,7 +56,8 @@ def selection_probabilities(tree, params: GuidingParameters):
 
 def _train(tree, data, key, built, params: GuidingParameters):
     tree, rejected = splat.record(tree, data.position, data.direction, data.irradiance,
-                                   data.weight, key, params.spatial_filter, params.directional_filter)
+                                   data.weight, key, params.spatial_filter, params.directional_filter,
+                                   data.selection.leaf)
     if params.bsdf_sampling_fraction_loss != "none":
         selection = data.selection._replace(weight=jnp.where(built, data.selection.weight, 0.0))
         theta, state = alpha.train(*tree.payload, selection, params.bsdf_sampling_fraction_loss)

@@ -36,7 +36,8 @@ costs about the product. Each loop runs for the largest step count of its lanes,
 O(lanes) work; a footprint overlaps at most the nodes of its tree, so the walks always end.
 Weight is recorded for every record in one pass; energy only for the records that carry some,
 packed first and walked ``CHUNK`` at a time (the chunks without any are skipped), so records
-of paths that found no light cost one leaf lookup, and a long walk holds up only its chunk.
+of paths that found no light cost one leaf lookup (none when the caller passes the leaves), and a
+long walk holds up only its chunk.
 
 Records with a non-finite position, direction, value, weight or energy, a negative value or a
 negative weight change nothing and are counted as rejected. A weight of exactly 0 marks an
@@ -212,10 +213,11 @@ def _spatial_footprint(p, ext):
     return jnp.clip(p - 0.5 * ext, 0.0, 1.0 - ext)
 
 
-def _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key):
-    """Exact box filter over the S-tree leaves: stackless depth-first walk, nested D-tree splats."""
+def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, key):
+    """Exact box filter over the S-tree leaves (``leaf`` holds ``p``): stackless depth-first
+    walk, nested D-tree splats."""
     n = p.shape[1]
-    ext = _leaf_extent(tree, leaf_of(tree, p))
+    ext = _leaf_extent(tree, leaf)
     f0 = _spatial_footprint(p, ext)
     f1 = f0 + ext
     inv_vol = 1.0 / (ext[0] * ext[1] * ext[2])
@@ -264,11 +266,12 @@ def _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key):
     return jax.lax.while_loop(cond, body, init)[0]
 
 
-def _spatial_record(tree, p, uv, energy, weight, active, spatial_filter, directional_filter, key):
-    """The spatial filter (``p`` already jittered for ``stochastic``), then the leaf records."""
+def _spatial_record(tree, p, leaf, uv, energy, weight, active, spatial_filter, directional_filter, key):
+    """The spatial filter (``p`` already jittered for ``stochastic``, ``leaf`` the leaf holding
+    it), then the leaf records."""
     if spatial_filter == "box":
-        return _spatial_box(tree, p, uv, energy, weight, active, directional_filter, key)
-    return _leaf_record(tree, leaf_of(tree, p), uv, energy, weight, active, directional_filter, key)
+        return _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, key)
+    return _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key)
 
 
 def _pack(mask, arrays, size):
@@ -291,62 +294,72 @@ def _lanes(a, c, size):
     return jax.lax.dynamic_slice_in_dim(a, c * size, size, axis=-1)
 
 
-def _record_energy(tree, p, uv, energy, carries, spatial_filter, directional_filter, key):
+def _record_energy(tree, p, leaf, uv, energy, carries, spatial_filter, directional_filter, key):
     """Splat the energy of the records where ``carries`` holds, CHUNK at a time: they are
     packed first and only the chunks holding them are walked, so the records without energy
     (most of them when light is hard to find) cost nothing, and each chunk's box-filter walk
     runs only as long as its own longest one."""
     size = min(CHUNK, carries.shape[0])
-    (p, uv, energy), live = _pack(carries, (p, uv, energy), size)
+    (p, leaf, uv, energy), live = _pack(carries, (p, leaf, uv, energy), size)
 
     def chunk(c, active, tree):
-        return _spatial_record(tree, _lanes(p, c, size), _lanes(uv, c, size), _lanes(energy, c, size),
-                               None, active, spatial_filter, directional_filter, jax.random.fold_in(key, c))
+        return _spatial_record(tree, _lanes(p, c, size), _lanes(leaf, c, size), _lanes(uv, c, size),
+                               _lanes(energy, c, size), None, active, spatial_filter, directional_filter,
+                               jax.random.fold_in(key, c))
 
     return _over_chunks(live, size, chunk, tree)
 
 
 @partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
-def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter):
+def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, leaf=None):
     """The valid records are packed first and handled CHUNK at a time (lanes of vertices that
-    do not exist cost nothing): weight (and the stochastic filter's jitter), then energy."""
+    do not exist cost nothing): weight (and the stochastic filter's jitter), then energy. Each
+    record's leaf is looked up once (twice when jittered) and kept for the energy pass."""
     energy = value * weight
     finite = (jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(w), axis=0)
               & jnp.isfinite(value) & jnp.isfinite(weight) & jnp.isfinite(energy))
     valid = finite & (weight > 0) & (value >= 0)
     rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
     size = min(CHUNK, valid.shape[0])
-    (x, w, energy, weight), live = _pack(valid, (x, w, energy, weight), size)
+    known = leaf is not None
+    (x, w, energy, weight, leaf), live = _pack(
+        valid, (x, w, energy, weight, leaf if known else jnp.zeros(valid.shape, jnp.int32)), size)
     k_s, k_d = jax.random.split(key)
 
     def weights(c, active, carry):
-        tree, p_all, uv_all = carry
+        tree, p_all, leaf_all, uv_all = carry
         p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
         uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
+        here = _lanes(leaf, c, size) if known else leaf_of(tree, p)
         if spatial_filter == "stochastic":
-            ext = _leaf_extent(tree, leaf_of(tree, p))
+            ext = _leaf_extent(tree, here)
             jitter = jax.random.uniform(jax.random.fold_in(k_s, c), p.shape, jnp.float32)
             p = jnp.clip(_spatial_footprint(p, ext) + ext * jitter, 0.0, ONE_MINUS)
-        tree = _spatial_record(tree, p, uv, _lanes(energy, c, size), _lanes(weight, c, size),
+            here = leaf_of(tree, p)
+        tree = _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),
                                active, spatial_filter, None, k_d)
         put = lambda all_, a: jax.lax.dynamic_update_slice_in_dim(all_, a, c * size, axis=-1)
-        return tree, put(p_all, p), put(uv_all, uv)
+        return tree, put(p_all, p), put(leaf_all, here), put(uv_all, uv)
 
     m = energy.shape[0]
-    tree, p, uv = _over_chunks(live, size, weights, (tree, jnp.zeros((3, m)), jnp.zeros((2, m))))
-    tree = _record_energy(tree, p, uv, energy, (jnp.arange(m) < live) & (energy > 0),
+    tree, p, leaf, uv = _over_chunks(live, size, weights, (tree, jnp.zeros((3, m)), jnp.zeros(m, jnp.int32),
+                                                           jnp.zeros((2, m))))
+    tree = _record_energy(tree, p, leaf, uv, energy, (jnp.arange(m) < live) & (energy > 0),
                           spatial_filter, directional_filter, k_d)
     return tree, rejected
 
 
-def record(tree, x, w, value, weight, key, spatial_filter="nearest", directional_filter="nearest"):
+def record(tree, x, w, value, weight, key, spatial_filter="nearest", directional_filter="nearest",
+           leaf=None):
     """Splat records into the building trees: ``(tree, rejected)`` (jitted; filters are static).
 
     ``x [3, N]`` world positions, ``w [3, N]`` unit world directions, ``value [N]`` the
     irradiance estimate (local radiance / p_final), ``weight [N]`` the statistical weight
     (0 for unused lanes). Energy ``value · weight`` goes to the D-tree, ``weight`` to the leaf.
+    ``leaf [N]``, when given, is the spatial leaf holding each ``x`` (`sdtree.leaf_index`; the
+    guided trace knows it), which saves looking it up.
     """
     for name, f in (("spatial_filter", spatial_filter), ("directional_filter", directional_filter)):
         if f not in FILTERS:
             raise JaxppgError(f"{name} must be one of {', '.join(FILTERS)}, got {f!r}")
-    return _record(tree, x, w, value, weight, key, spatial_filter, directional_filter)
+    return _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, leaf)
