@@ -33,3 +33,8 @@ def test_take_by_selects_equals_the_gather():
         want = np.asarray(table)[:, np.clip(np.asarray(index), 0, size - 1)]
         np.testing.assert_array_equal(np.asarray(vecmath.take(table, index)), want)
         np.testing.assert_array_equal(np.asarray(vecmath.take(table[0], index)), want[0])
+
+
+def test_pow2_is_exact_over_the_normal_exponents():
+    k = np.arange(-126, 128, dtype=np.int32)
+    np.testing.assert_array_equal(np.asarray(vecmath.pow2(jnp.asarray(k))), np.ldexp(np.float32(1.0), k))

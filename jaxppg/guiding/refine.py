@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import vecmath
 from .sdtree import MAX_DIR_DEPTH, MAX_SPATIAL_DEPTH, DTreePool, is_leaf
 
 
@@ -172,7 +173,7 @@ def rebuild_dtrees(tree, rho):
         up = up.at[tgt].set(4 * parent + slot, mode="drop")
         depth = depth.at[tgt].set(lvl + 1, mode="drop")
         parent_corner = jnp.repeat(jax.lax.dynamic_slice_in_dim(corner, lo, chunk, axis=1), 4, axis=1)
-        corner = corner.at[:, tgt].set(parent_corner + jnp.ldexp(slot_offset, -lvl), mode="drop")
+        corner = corner.at[:, tgt].set(parent_corner + slot_offset * vecmath.pow2(-lvl), mode="drop")
         ref = ref.at[tgt].set(rc, mode="drop")
         ref_sums = ref_sums.at[tgt].set(new_sums, mode="drop")
         total = total.at[tgt].set(jnp.repeat(c_total, 4), mode="drop")
