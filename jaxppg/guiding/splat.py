@@ -313,24 +313,24 @@ def _record_energy(tree, p, leaf, uv, energy, carries, spatial_filter, direction
 @partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
 def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, leaf=None):
     """The valid records are packed first and handled CHUNK at a time (lanes of vertices that
-    do not exist cost nothing): weight (and the stochastic filter's jitter), then energy. Each
-    record's leaf is looked up once (twice when jittered) and kept for the energy pass."""
+    do not exist cost nothing): weight (and the stochastic filter's jitter), then energy. A
+    record's leaf, given or looked up, is looked up again only after a jitter, and is kept for
+    the energy pass."""
     energy = value * weight
     finite = (jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(w), axis=0)
               & jnp.isfinite(value) & jnp.isfinite(weight) & jnp.isfinite(energy))
     valid = finite & (weight > 0) & (value >= 0)
     rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
     size = min(CHUNK, valid.shape[0])
-    known = leaf is not None
-    (x, w, energy, weight, leaf), live = _pack(
-        valid, (x, w, energy, weight, leaf if known else jnp.zeros(valid.shape, jnp.int32)), size)
+    packed, live = _pack(valid, (x, w, energy, weight) + (() if leaf is None else (leaf,)), size)
+    (x, w, energy, weight), leaf = packed[:4], (packed[4] if leaf is not None else None)
     k_s, k_d = jax.random.split(key)
 
     def weights(c, active, carry):
         tree, p_all, leaf_all, uv_all = carry
         p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
         uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
-        here = _lanes(leaf, c, size) if known else leaf_of(tree, p)
+        here = leaf_of(tree, p) if leaf is None else _lanes(leaf, c, size)
         if spatial_filter == "stochastic":
             ext = _leaf_extent(tree, here)
             jitter = jax.random.uniform(jax.random.fold_in(k_s, c), p.shape, jnp.float32)
