@@ -156,31 +156,29 @@ def _synthetic_batch(key, theta, target, batch):
 
 
 def test_vectorised_training_converges_per_sample_like_the_sequential_reference():
-    """The reference steps once per record, drawing each direction with the latest α; `train`
-    on passes of 128 records (directions drawn with the pass's α) must follow the same
-    α(samples) curve, while one plain step per pass (the naive vectorisation) lags far
+    """The reference trains record by record, drawing each direction with the latest α;
+    `train` on passes of 128 records (directions drawn with the pass's α) must follow the
+    same α(samples) curve, while one plain step per pass (the naive vectorisation) lags far
     behind. Averaged over 8 seeds so the curves' noise is well under the tolerance."""
-    target, passes, per_pass = 0.1, 6, 128
+    target, passes, per_pass = 0.1, 12, 128
 
     def sequential(key):
-        def one(carry, k):
-            theta, state = carry
-            theta, state, _ = alpha.step(theta, state, _synthetic_batch(k, theta, target, 1), "kl")
-            return (theta, state), theta[0]
-        _, thetas = jax.lax.scan(one, (jnp.zeros(1), alpha.init_state(1)),
-                                 jax.random.split(key, passes * per_pass))
+        def one(state, k):
+            state = alpha.train(state, _synthetic_batch(k, state.theta, target, 1), "kl")
+            return state, state.theta[0]
+        _, thetas = jax.lax.scan(one, alpha.new_leaf_state(1), jax.random.split(key, passes * per_pass))
         return alpha.selection_probability(thetas[per_pass - 1::per_pass])
 
-    def vectorised(key, per_record):
-        def one(carry, k):
-            theta, state = carry
-            batch = _synthetic_batch(k, theta, target, per_pass)
-            if per_record:
-                theta, state = alpha.train(theta, state, batch, "kl")
+    def vectorised(key, reference_cadence):
+        def one(state, k):
+            batch = _synthetic_batch(k, state.theta, target, per_pass)
+            if reference_cadence:
+                state = alpha.train(state, batch, "kl")
             else:
-                theta, state, _ = alpha.step(theta, state, batch, "kl")
-            return (theta, state), theta[0]
-        _, thetas = jax.lax.scan(one, (jnp.zeros(1), alpha.init_state(1)), jax.random.split(key, passes))
+                theta, adam, _ = alpha.step(state.theta, state.adam, batch, "kl")
+                state = state._replace(theta=theta, adam=adam)
+            return state, state.theta[0]
+        _, thetas = jax.lax.scan(one, alpha.new_leaf_state(1), jax.random.split(key, passes))
         return alpha.selection_probability(thetas)
 
     keys = jax.random.split(jax.random.key(5), 8)
@@ -189,37 +187,85 @@ def test_vectorised_training_converges_per_sample_like_the_sequential_reference(
     naive = np.asarray(jax.vmap(lambda k: vectorised(k, False))(keys)).mean(axis=0)
     assert ref[-1] < 0.3                      # the reference has largely converged from 0.5
     assert np.max(np.abs(ours - ref)) < 0.05, (ours, ref)
-    assert np.min(np.abs(naive - ref)[2:]) > 0.15, (naive, ref)
+    assert np.min(np.abs(naive - ref)[3:]) > 0.15, (naive, ref)
 
 
-def test_train_steps_each_leaf_once_per_usable_record():
-    leaf = np.array([0, 2, 2, 0, 2, 3, 3, 0, 2])
-    product = np.array([1, 1, 1, 1, 0, 1, 1, 1, 1.0])     # one record of leaf 2 has F = 0
-    s = samples(leaf, np.ones(9), product, np.ones(9), np.full(9, 0.5), np.full(9, 2.0))
-    theta, state = alpha.train(jnp.zeros(4), alpha.init_state(4), s, "kl")
-    np.testing.assert_array_equal(np.asarray(state[0].count), [3, 0, 3, 2])
-    # the guide explains these records better (p_guide > p_bsdf), so α falls; leaf 1 is untouched
-    assert float(theta[1]) == 0.0 and float(theta[0]) < 0 and float(theta[3]) < 0
+def reference_cadence(state, s, loss="kl"):
+    """The reference's optimiser record by record, in float64: each usable record adds w·g
+    (g: its closed-form gradient + 0.01 θ) and w to its leaf's pending sums; once the pending
+    weight exceeds 1, one Adam step (β = 0.9, 0.999, ε = 1e-8, lr 0.01; θ clamped to ±20)
+    on Σ w·g / Σ w, and the sums restart from 0. ``state``: (θ, steps, m, v, Σ w·g, Σ w)."""
+    theta, steps, m, v, pending_g, pending_w = (np.array(a, np.float64) for a in state)
+    fields = [np.asarray(a) for a in s]
+    for i in range(len(fields[0])):
+        one = samples(*(np.asarray(f[i:i + 1]) for f in fields))
+        l, w = int(fields[0][i]), float(fields[1][i])
+        if not bool(alpha.usable(one)[0]):
+            continue
+        g = closed_form_gradient(theta, one, loss)[l]
+        pending_g[l] += w * g
+        pending_w[l] += w
+        if pending_w[l] > 1:
+            g = pending_g[l] / pending_w[l]
+            steps[l] += 1
+            m[l] = 0.9 * m[l] + 0.1 * g
+            v[l] = 0.999 * v[l] + 0.001 * g * g
+            update = 0.01 * (m[l] / (1 - 0.9 ** steps[l])) / (np.sqrt(v[l] / (1 - 0.999 ** steps[l])) + 1e-8)
+            theta[l] = np.clip(theta[l] - update, -20, 20)
+            pending_g[l] = pending_w[l] = 0.0
+    return theta, steps, m, v, pending_g, pending_w
+
+
+def as_tuple(state):
+    """(θ, steps, m, v, Σ w·g, Σ w) of a `LeafState`, as numpy arrays."""
+    adam = state.adam[0]
+    return tuple(np.asarray(a) for a in (state.theta, adam.count, adam.mu, adam.nu,
+                                         state.pending_gradient, state.pending_weight))
+
+
+def test_train_steps_once_per_batch_of_weight_above_one():
+    """By hand: weight-1 records step every second record, weight-½ every third; what is
+    left pending carries over to the next batch; a record with F = 0 does not count."""
+    leaf = np.array([0, 2, 2, 0, 2, 3, 3, 0, 2, 4, 4, 4, 5, 5])
+    weight = np.array([1, 1, 1, 1, 1, 1, 1, 1, 1, .5, .5, .5, .5, .5])
+    product = np.array([1, 1, 1, 1, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1.0])     # one record of leaf 2 has F = 0
+    n = len(leaf)
+    state = alpha.train(alpha.new_leaf_state(6), samples(leaf, weight, product, np.ones(n),
+                                                         np.full(n, 0.5), np.full(n, 2.0)), "kl")
+    np.testing.assert_array_equal(np.asarray(state.adam[0].count), [1, 0, 1, 1, 1, 0])
+    np.testing.assert_array_equal(np.asarray(state.pending_weight), [1, 0, 1, 0, 0, 1])
+    # the guide explains these records better (p_guide > p_bsdf), so α falls; leaves 1 and 5 stay
+    theta = np.asarray(state.theta)
+    assert theta[1] == 0.0 and theta[5] == 0.0 and np.all(theta[[0, 2, 3, 4]] < 0)
+    # one more record for leaves 0 (weight 1), 5 (¼) and 1 (1): 0 and 5 complete a batch
+    # (pending 2 and 1.25), 1 does not (exactly 1 is not above 1)
+    again = alpha.train(state, samples([0, 5, 1], [1, 0.25, 1], [1, 1, 1], [1, 1, 1], [0.5] * 3, [2] * 3), "kl")
+    np.testing.assert_array_equal(np.asarray(again.adam[0].count), [2, 0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(again.pending_weight), [0, 1, 1, 0, 0, 0])
 
 
 @pytest.mark.parametrize("num_leaves,n,sliced", [(4, 11, False), (3 * alpha.SLOTS + 5, 400, False),
                                                 (3 * alpha.SLOTS + 5, 400, True)])   # one group, several
-def test_train_equals_one_step_per_record_in_record_order(num_leaves, n, sliced, monkeypatch):
+def test_train_follows_the_reference_cadence_record_by_record(num_leaves, n, sliced, monkeypatch):
+    """Two batches in turn (what is pending carries over), records of weights ½, 1 and
+    random ones in [0.3, 2], some unusable: θ, step counts, moments and pending sums as the
+    reference's optimiser (`reference_cadence`) has them."""
     if sliced:
         monkeypatch.setattr(alpha, "TRAIN_SLICE", 64)      # 7 slices trained in turn
     rng = np.random.default_rng(7)
     leaf = np.concatenate([[0, 2, 2, 0, 2, 3, 3, 0, 2, 3, 0], rng.integers(2, num_leaves, n - 11)])
-    s = samples(leaf, rng.uniform(0.5, 2, n), rng.uniform(0, 3, n), rng.uniform(0.1, 2, n),
+    weight = np.where(rng.random(n) < 0.5, rng.choice([0.5, 1.0], n), rng.uniform(0.3, 2, n))
+    s = samples(leaf, weight, rng.uniform(0, 3, n) * (rng.random(n) > 0.1), rng.uniform(0.1, 2, n),
                 rng.uniform(0, 2, n), rng.uniform(0, 2, n))
-    theta, state = alpha.train(jnp.zeros(num_leaves), alpha.init_state(num_leaves), s, "kl")
-    ref_theta, ref_state = jnp.zeros(num_leaves), alpha.init_state(num_leaves)
-    step = jax.jit(alpha.step, static_argnames="loss")
-    for i in range(n):
-        one = jax.tree.map(lambda a: a[i:i + 1], s)
-        ref_theta, ref_state, _ = step(ref_theta, ref_state, one, loss="kl")
-    np.testing.assert_allclose(np.asarray(theta), np.asarray(ref_theta), rtol=1e-5, atol=1e-7)
-    np.testing.assert_array_equal(np.asarray(state[0].count), np.asarray(ref_state[0].count))
-    assert float(theta[1]) == 0.0 and np.all(np.asarray(theta)[[0, 2, 3]] != 0.0)
+    halves = [jax.tree.map(lambda a: a[:n // 2], s), jax.tree.map(lambda a: a[n // 2:], s)]
+    state, ref = alpha.new_leaf_state(num_leaves), as_tuple(alpha.new_leaf_state(num_leaves))
+    for half in halves:
+        state, ref = alpha.train(state, half, "kl"), reference_cadence(ref, half)
+    ours = as_tuple(state)
+    np.testing.assert_array_equal(ours[1], ref[1])                     # step counts
+    for got, want in zip(ours[:1] + ours[2:], ref[:1] + ref[2:]):       # θ, moments, pending
+        np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-6)
+    assert ours[0][1] == 0.0 and np.all(ours[0][[0, 2, 3]] != 0.0)
 
 
 @pytest.mark.parametrize("n,num_keys", [(56_377, 4096), (8192, 1 << 20)])   # packed sort, fallback

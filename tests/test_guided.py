@@ -149,7 +149,7 @@ def test_learned_alpha_falls_on_diffuse_box_with_a_small_light_and_no_nee():
     """Only records whose path later reached the light (F > 0) train α, and with a small light
     and NEE off they are rare; the guide must also first resolve the light within each leaf.
     The reference needs ~1024 spp at 128×128 before guiding pays off here, and so does α:
-    it rises while the guide is blurred (0.53 at 64 spp here), then falls (about 4 minutes)."""
+    it rises while the guide is blurred (0.53 at 64 spp here), then falls (1–2 minutes)."""
     assert mean_learned_alpha(guided("cornell-box-small-light", 1024, nee="never", res=128)) < 0.45
 
 

@@ -31,6 +31,12 @@ MAX_GRADIENT = 1e15
 # the same per leaf at any width, so narrow groups waste least on leaves with few records).
 SLOTS = 32
 TRAIN_SLICE = 1 << 17   # records sorted by leaf at once in `train`
+# An Adam step is taken once a leaf's pending statistical weight exceeds this (the
+# reference's batch size 1, compared strictly: one step per 2 records of weight 1).
+BATCH_WEIGHT = 1.0
+# Records of each leaf looked at per vectorised step of `train`: enough to complete a batch
+# of records of weight ≥ ½ (kickstart's) in one step.
+WINDOW = 3
 
 
 class SelectionSamples(NamedTuple):
@@ -107,41 +113,47 @@ def init_state(num_leaves: int):
 
 
 class LeafState(NamedTuple):
-    """The SD-tree's per-leaf payload: θ and its Adam state (children inherit both on a split)."""
-    theta: jnp.ndarray   # float32 [S]
-    adam: Any            # optax Adam state of every leaf: step counts [S] and moments [S]
+    """The SD-tree's per-leaf payload: θ, its Adam state and the records gathered since the
+    leaf's last step (children inherit all of it on a split, as the reference copies its
+    optimiser with the D-trees)."""
+    theta: jnp.ndarray           # float32 [S]
+    adam: Any                    # optax Adam state of every leaf: step counts [S] and moments [S]
+    pending_gradient: jnp.ndarray  # float32 [S] Σ w·g of the records not yet stepped on
+    pending_weight: jnp.ndarray    # float32 [S] their Σ w
 
 
 def new_leaf_state(num_leaves: int) -> LeafState:
-    """θ = 0 (α = ½) and fresh Adam state for ``num_leaves`` spatial nodes."""
-    return LeafState(theta=jnp.zeros((num_leaves,), jnp.float32), adam=init_state(num_leaves))
+    """θ = 0 (α = ½), fresh Adam state and nothing pending for ``num_leaves`` spatial nodes."""
+    zeros = jnp.zeros((num_leaves,), jnp.float32)
+    return LeafState(theta=zeros, adam=init_state(num_leaves), pending_gradient=zeros, pending_weight=zeros)
 
 
 def step(theta, state, samples: SelectionSamples, loss: str):
-    """One Adam step for every leaf that has usable records; the others keep θ and moments.
-
-    Returns ``(theta, state, trained[L] bool)``; θ is clamped to [−20, 20].
-    """
+    """One Adam step on the whole batch (``state``: the Adam state) for every leaf that has
+    usable records; the others keep θ and moments. Returns ``(theta, state, trained[L] bool)``."""
     trained = leaf_weights(samples, theta.shape[0]) > 0
     return (*_adam_step(theta, state, jax.grad(objective)(theta, samples, loss), trained), trained)
 
 
 def _adam_step(theta, state, grad, trained):
     """Adam on the leaves where ``trained``; θ clamped, the other leaves keep θ and moments."""
-    grad = jnp.clip(jnp.where(jnp.isfinite(grad), grad, 0.0), -MAX_GRADIENT, MAX_GRADIENT)
+    grad = _bounded(grad)
     updates, new_state = jax.vmap(optimizer().update)(grad, state)
     new_theta = jnp.clip(theta + updates, -THETA_LIMIT, THETA_LIMIT)
     keep = lambda new, old: jnp.where(trained.reshape(trained.shape + (1,) * (new.ndim - 1)), new, old)
     return jnp.where(trained, new_theta, theta), jax.tree.map(keep, new_state, state)
 
 
-def _step_per_leaf(theta, state, samples: SelectionSamples, loss: str):
-    """`step` for a batch whose row l, if usable, is a record of leaf l: the objective is
-    then elementwise, J_l(θ_l) + ½·0.01·θ_l² where row l is usable (no segment sums)."""
-    trained = usable(samples)
-    per_leaf = lambda th: jnp.sum(jnp.where(
-        trained, sample_objective(th, samples, loss) + 0.5 * L2_WEIGHT * th * th, 0.0))
-    return _adam_step(theta, state, jax.grad(per_leaf)(theta), trained)
+def _bounded(grad):
+    """Gradients with NaN set to 0 and magnitudes clipped to `MAX_GRADIENT`."""
+    return jnp.clip(jnp.where(jnp.isnan(grad), 0.0, grad), -MAX_GRADIENT, MAX_GRADIENT)
+
+
+def record_gradients(theta, samples: SelectionSamples, loss: str):
+    """Per record, ∂/∂θ of J(θ) + ½·0.01·θ² at the record's own ``theta`` (any shape, like
+    the samples' fields): the spec's one-sample gradient plus the L2 term."""
+    per_record = lambda th: jnp.sum(sample_objective(th, samples, loss) + 0.5 * L2_WEIGHT * th * th)
+    return _bounded(jax.grad(per_record)(theta))
 
 
 def _stable_order(key, num_keys: int):
@@ -155,32 +167,36 @@ def _stable_order(key, num_keys: int):
     return (jnp.sort(packed) & jnp.uint32((1 << index_bits) - 1)).astype(jnp.int32)
 
 
-def train(theta, state, samples: SelectionSamples, loss: str):
-    """Train on a batch's records at the reference's cadence: one Adam step per record.
+def train(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
+    """Train on a batch's records at the reference's cadence (its ``AdamOptimizer.append``).
 
-    The reference updates each leaf sequentially, record by record. Here the records are
-    grouped by leaf and the leaves that have records are ordered by their count, busiest
-    first, and trained ``SLOTS`` at a time: step j of a group updates, in one vectorised
-    step, every leaf of the group with a j-th usable record, so each leaf takes exactly as
-    many steps as it has records, and a group runs for its busiest leaf's count (which the
-    S-tree's split rule keeps to a few thousand per pass). The work is thus about
-    SLOTS x (records of the busiest leaf of each group), not leaves x (largest count).
-    What differs from the reference is only that a batch's directions were all drawn with
-    the α of the batch's start. More than ``TRAIN_SLICE`` records are trained slice after
-    slice (sorting them all at once costs more than proportionally on the CPU).
+    Each leaf takes its usable records in order, adding w·g (g: `record_gradients` at the
+    leaf's current θ) and w to its pending sums; once the pending weight exceeds
+    `BATCH_WEIGHT` it takes one Adam step on Σ w·g / Σ w and starts again from zero (records
+    of weight 1: a step per 2 records, of weight ½: per 3). What is still pending at the end
+    of the batch stays in the state for the next one.
+
+    Vectorised, the records are grouped by leaf and the leaves that have records ordered by
+    their count, busiest first, then trained ``SLOTS`` at a time: a vectorised step looks at
+    the next `WINDOW` records of every leaf of the group, consumes them up to the one that
+    completes a batch, and steps where one did. A group runs for its busiest leaf's steps
+    (which the S-tree's split rule keeps to a few thousand per pass), so the work is about
+    SLOTS x (steps of the busiest leaf of each group). What differs from the reference is
+    only that a batch's directions were all drawn with the α of the batch's start. More than
+    ``TRAIN_SLICE`` records are trained slice after slice (sorting them all at once costs
+    more than proportionally on the CPU).
     """
     n = samples.leaf.shape[0]
     if n <= TRAIN_SLICE:
-        return _train_slice(theta, state, samples, loss)
+        return _train_slice(state, samples, loss)
     slices = -(-n // TRAIN_SLICE)
     padded = jax.tree.map(lambda a: jnp.pad(a, (0, slices * TRAIN_SLICE - n)).reshape(slices, -1), samples)
-    step = lambda carry, part: (_train_slice(*carry, part, loss), None)
-    return jax.lax.scan(step, (theta, state), padded)[0]
+    return jax.lax.scan(lambda st, part: (_train_slice(st, part, loss), None), state, padded)[0]
 
 
-def _train_slice(theta, state, samples: SelectionSamples, loss: str):
+def _train_slice(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
     """`train` on records sorted at once."""
-    num_leaves, num_records = theta.shape[0], samples.leaf.shape[0]
+    num_leaves, num_records = state.theta.shape[0], samples.leaf.shape[0]
     ok = usable(samples)
     key = jnp.where(ok, samples.leaf, num_leaves)           # unusable records sort last
     order = _stable_order(key, num_leaves + 1)
@@ -193,20 +209,34 @@ def _train_slice(theta, state, samples: SelectionSamples, loss: str):
     busiest = jnp.pad(jnp.argsort(-counts, stable=True), (0, groups * SLOTS - num_leaves),
                       constant_values=num_leaves)           # padding lanes: no leaf
     get = lambda a, leaves: a.at[leaves].get(mode="fill", fill_value=0)
+    ahead = jnp.arange(WINDOW)[:, None]
 
-    def group(g, carry):
-        theta, state = carry
+    def group(g, state):
         leaves = jax.lax.dynamic_slice_in_dim(busiest, g * SLOTS, SLOTS)
         count, start = get(counts, leaves), get(starts, leaves)
 
-        def one(j, carry):
-            index = jnp.minimum(start + j, num_records - 1)
-            batch = SelectionSamples(leaves, *table[:, index])
-            batch = batch._replace(weight=jnp.where(j < count, batch.weight, 0.0))
-            return _step_per_leaf(*carry, batch, loss)
+        def one(carry):
+            st, taken = carry
+            present = taken + ahead < count                  # [WINDOW, SLOTS]
+            index = jnp.minimum(start + taken + ahead, num_records - 1)
+            window = SelectionSamples(jnp.broadcast_to(leaves, index.shape), *table[:, index])
+            w = jnp.where(present, window.weight, 0.0)
+            grad = record_gradients(jnp.broadcast_to(st.theta, index.shape), window, loss)
+            weight = st.pending_weight + jnp.cumsum(w, axis=0)
+            full = present & (weight > BATCH_WEIGHT)
+            stepped = jnp.any(full, axis=0)
+            used = jnp.where(stepped, jnp.argmax(full, axis=0) + 1, jnp.sum(present, axis=0))
+            within = ahead < used
+            gradient = st.pending_gradient + jnp.sum(jnp.where(within, w * grad, 0.0), axis=0)
+            weight = st.pending_weight + jnp.sum(jnp.where(within, w, 0.0), axis=0)
+            theta, adam = _adam_step(st.theta, st.adam, gradient / jnp.where(stepped, weight, 1.0), stepped)
+            st = LeafState(theta, adam, jnp.where(stepped, 0.0, gradient), jnp.where(stepped, 0.0, weight))
+            return st, taken + used
 
-        local = jax.lax.fori_loop(0, count[0], one, jax.tree.map(lambda a: get(a, leaves), (theta, state)))
-        return jax.tree.map(lambda a, b: a.at[leaves].set(b, mode="drop"), (theta, state), local)
+        local = jax.tree.map(lambda a: get(a, leaves), state)
+        local, _ = jax.lax.while_loop(lambda c: jnp.any(c[1] < count), one,
+                                      (local, jnp.zeros(SLOTS, jnp.int32)))
+        return jax.tree.map(lambda a, b: a.at[leaves].set(b, mode="drop"), state, local)
 
     trained_leaves = jnp.sum(counts > 0)
-    return jax.lax.fori_loop(0, (trained_leaves + SLOTS - 1) // SLOTS, group, (theta, state))
+    return jax.lax.fori_loop(0, (trained_leaves + SLOTS - 1) // SLOTS, group, state)

@@ -60,8 +60,8 @@ def _train(tree, data, key, built, params: GuidingParameters):
                                    data.selection.leaf)
     if params.bsdf_sampling_fraction_loss != "none":
         selection = data.selection._replace(weight=jnp.where(built, data.selection.weight, 0.0))
-        theta, state = alpha.train(*tree.payload, selection, params.bsdf_sampling_fraction_loss)
-        tree = sdtree.with_payload(tree, alpha.LeafState(theta, state))
+        tree = sdtree.with_payload(tree, alpha.train(tree.payload, selection,
+                                                     params.bsdf_sampling_fraction_loss))
     return tree, rejected
 
 
