@@ -109,6 +109,8 @@ def main():
 
     first, best = timed(jax.jit(lambda t, x: sdtree.leaf_index(t, x)[0]), tree, x)
     print(f"leaf_index       {n / best / 1e6:7.3f} M/s   (compile {first - best:.1f} s)")
+    first, best = timed(jax.jit(lambda t, x: sdtree.leaf_index(t, x, sdtree.leaf_grid(t))[0]), tree, x)
+    print(f"  from the grid  {n / best / 1e6:7.3f} M/s   (grid built in the same call)")
     leaf = sdtree.leaf_index(tree, x)[0]
 
     def sample_pdf(t, leaf, u, w):

@@ -40,7 +40,7 @@ def _furnace_records(tmp_path, nee, guided, spp=64, seed=1, raw=False):
     settings = path_settings(scene, nee)._replace(record_vertices=MAX_DEPTH - 1)
     config = sdtree.SDTreeConfig(spatial_capacity=15, dir_capacity=64)
     tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
-    guide = Guide(tree=tree, alpha=jnp.full((15,), 0.5), built=jnp.asarray(guided),
+    guide = Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), alpha=jnp.full((15,), 0.5), built=jnp.asarray(guided),
                   nee_on=jnp.asarray(nee == "always"))
     n = scene.width * scene.height * spp
     pixel = jnp.arange(n, dtype=jnp.int32) % (scene.width * scene.height)

@@ -326,6 +326,30 @@ def test_leaf_lookup_boxes_and_per_leaf_trees():
 
 
 # ---------------------------------------------------------------- inspection
+def test_lookup_grid_finds_the_same_leaves_as_a_descent_from_the_root():
+    """An adaptive S-tree (leaves from depth 3 to well below the grid's depth 12, refined
+    where random leaves got many samples): lookups started from `leaf_grid` give the leaves of
+    a descent from the root, for random points and for points on dyadic cell borders."""
+    config = SDTreeConfig(spatial_capacity=1023, dir_capacity=2048)
+    tree = sdtree.new(np.zeros(3), np.ones(3), config)
+    rng = np.random.default_rng(5)
+    tree = tree._replace(build_weight=tree.build_weight.at[0].set(64.0))
+    for _ in range(12):
+        tree, _ = refine.refine(tree, 0, 4, s_tree_threshold=9)
+        leaves = np.nonzero(np.asarray(sdtree.is_leaf(tree)))[0]
+        hot = rng.choice(leaves, size=min(3, leaves.size), replace=False)
+        tree = tree._replace(build_weight=jnp.zeros_like(tree.build_weight).at[hot].set(40.0))
+    depth = np.asarray(tree.s_depth)[np.asarray(sdtree.is_leaf(tree))]
+    assert depth.min() < sdtree.GRID_DEPTH < depth.max(), (depth.min(), depth.max())
+    x = np.concatenate([rng.random((3, 20_000)),
+                        rng.integers(0, 64, (3, 4000)) / 64.0,                  # cell corners
+                        np.nextafter(rng.integers(1, 64, (3, 2000)) / 64.0, 0)], axis=1)
+    x = jnp.asarray(x, jnp.float32)
+    grid = sdtree.leaf_grid(tree)
+    np.testing.assert_array_equal(np.asarray(sdtree.leaf_index(tree, x, grid)[0]),
+                                  np.asarray(sdtree.leaf_index(tree, x)[0]))
+
+
 def test_save_load_round_trip_image_and_stats(tmp_path):
     c, s, d = random_dtree(np.random.default_rng(9), max_depth=10)
     tree = install(one_leaf_tree(), [(c, s, d)])

@@ -74,7 +74,8 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
                                       jax.random.uniform(k_jitter, (2, spp * num_pixels)))
-    guide = Guide(tree=tree, alpha=selection_probabilities(tree, params), built=built, nee_on=nee_on)
+    guide = Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), alpha=selection_probabilities(tree, params),
+                  built=built, nee_on=nee_on)
     return trace(arrays, settings, k_trace, origin, direction, guide, live)
 
 

@@ -17,6 +17,7 @@ from . import sdtree
 class Guide(NamedTuple):
     """What the path tracer needs of the guiding state during one pass (a pytree)."""
     tree: sdtree.SDTree
+    leaf_grid: jnp.ndarray  # int32 [4096] `sdtree.leaf_grid` of the tree: where leaf lookups start
     alpha: jnp.ndarray     # [S] BSDF selection probability per spatial node
     built: jnp.ndarray     # [] bool: the sampling trees hold a learned distribution
     nee_on: jnp.ndarray    # [] bool: next-event estimation in this pass (kickstart switches it)

@@ -6,6 +6,9 @@ cube anchored at its minimum corner, as in the reference). Node 0 is the root; a
 first child has an odd index), ``s_child[n] = -1`` for a leaf. A node at depth d splits along
 axis ``d mod 3`` (x -> y -> z). Node boxes are stored in cube units ([0, 1]^3, exact dyadic
 numbers), ``s_lo``/``s_hi`` ``[3, S]``. Depth is capped at :data:`MAX_SPATIAL_DEPTH`.
+A lookup descends from the root, or from the cell of a 16³ grid holding the point
+(`leaf_grid`, computed from the S-tree once per trace or splat): then only points in leaves
+deeper than :data:`GRID_DEPTH` descend at all.
 
 Directional trees (D-trees). Two node pools of equal capacity D, ``sampling`` and
 ``building`` (:class:`DTreePool`). A node has four quadrants; quadrant index bit 0 is set for
@@ -48,6 +51,8 @@ from .directions import INV_FOUR_PI, ONE_MINUS, from_square, to_square
 
 MAX_DIR_DEPTH = 20
 MAX_SPATIAL_DEPTH = 60
+# Depth of the nodes whose cells make the spatial lookup grid (`leaf_grid`): 16 per axis.
+GRID_DEPTH = 12
 
 
 class SDTreeConfig(NamedTuple):
@@ -162,31 +167,57 @@ def to_cube(tree, x):
     return jnp.clip(jnp.nan_to_num(p), 0.0, ONE_MINUS)
 
 
-def leaf_of(tree, p):
-    """Leaf index ``[N]`` containing cube-unit points ``p [3, N]`` (a while loop over depth).
+def _spatial_cells(p):
+    """Cube-unit points ``[3, N]`` as 2^(MAX_SPATIAL_DEPTH / 3)-bit integers (exact for p in [0, 1))."""
+    return (p * float(1 << (MAX_SPATIAL_DEPTH // 3))).astype(jnp.uint32)
+
+
+def _spatial_descent(tree, cells, node, depth, depth_limit=MAX_SPATIAL_DEPTH):
+    """From ``node [N]`` — every lane still to descend at depth ``depth`` (a Python int) — down
+    to the leaf holding ``cells`` (`_spatial_cells`), or to the node at ``depth_limit``.
 
     Lanes still descending at step i are all at depth i, so the split axis i mod 3 is a scalar;
-    the side taken is binary digit i // 3 + 1 of the point's coordinate on that axis, read from
-    the coordinates scaled to 2^(MAX_SPATIAL_DEPTH / 3)-bit integers (exact for p in [0, 1))."""
+    the side taken is binary digit i // 3 + 1 of the point's coordinate on that axis."""
     bits = MAX_SPATIAL_DEPTH // 3
-    cells = (p * float(1 << bits)).astype(jnp.uint32)
 
     def body(s):
         node, i, _ = s
         ch = tree.s_child[node]
-        inner = ch >= 0
+        inner = (ch >= 0) & (i < depth_limit)
         coord = jax.lax.dynamic_index_in_dim(cells, i % 3, 0, keepdims=False)
         side = ((coord >> (bits - 1 - i // 3).astype(jnp.uint32)) & 1).astype(jnp.int32)
         return jnp.where(inner, ch + side, node), i + 1, jnp.any(inner)
 
-    init = (jnp.zeros(p.shape[1], jnp.int32), jnp.int32(0), jnp.bool_(True))
-    return jax.lax.while_loop(lambda s: s[2], body, init)[0]
+    return jax.lax.while_loop(lambda s: s[2], body, (node, jnp.int32(depth), jnp.bool_(True)))[0]
+
+
+def leaf_grid(tree):
+    """Where lookups start: for each cell of the 16³ grid of the cube's depth-`GRID_DEPTH`
+    nodes, the leaf containing it, or else that node (int32 ``[4096]``, index (x·16 + y)·16 + z).
+    Valid until the S-tree changes; one descent of 4096 lanes."""
+    side = 1 << (GRID_DEPTH // 3)
+    corner = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij")).reshape(3, -1)
+    cells = jnp.asarray(corner << (MAX_SPATIAL_DEPTH // 3 - GRID_DEPTH // 3), jnp.uint32)
+    return _spatial_descent(tree, cells, jnp.zeros(side ** 3, jnp.int32), 0, GRID_DEPTH)
+
+
+def leaf_of(tree, p, grid=None):
+    """Leaf index ``[N]`` containing cube-unit points ``p [3, N]``: a while loop over depth,
+    from the root, or with ``grid`` (`leaf_grid` of this tree) from the point's grid cell, so
+    only lanes in leaves deeper than `GRID_DEPTH` descend."""
+    cells = _spatial_cells(p)
+    if grid is None:
+        return _spatial_descent(tree, cells, jnp.zeros(p.shape[1], jnp.int32), 0)
+    top = (cells >> (MAX_SPATIAL_DEPTH // 3 - GRID_DEPTH // 3)).astype(jnp.int32)
+    side = 1 << (GRID_DEPTH // 3)
+    return _spatial_descent(tree, cells, grid[(top[0] * side + top[1]) * side + top[2]], GRID_DEPTH)
 
 
 @jax.jit
-def leaf_index(tree, x):
-    """Leaf containing world points ``x [3, N]`` and its world box: ``(leaf[N], lo[3,N], hi[3,N])``."""
-    leaf = leaf_of(tree, to_cube(tree, x))
+def leaf_index(tree, x, grid=None):
+    """Leaf containing world points ``x [3, N]`` and its world box: ``(leaf[N], lo[3,N], hi[3,N])``
+    (``grid``: `leaf_grid` of the tree, to start the lookups from)."""
+    leaf = leaf_of(tree, to_cube(tree, x), grid)
     lo = tree.cube_lo[:, None] + tree.cube_size * tree.s_lo[:, leaf]
     hi = tree.cube_lo[:, None] + tree.cube_size * tree.s_hi[:, leaf]
     return leaf, lo, hi

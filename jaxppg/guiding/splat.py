@@ -53,7 +53,7 @@ import numpy as np
 from .. import vecmath
 from ..errors import JaxppgError
 from .directions import ONE_MINUS, to_square
-from .sdtree import MAX_DIR_DEPTH, leaf_of, leaf_quadrant, to_cube
+from .sdtree import MAX_DIR_DEPTH, leaf_grid, leaf_of, leaf_quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
 CHUNK = 1 << 16   # records per chunk of an energy splat
@@ -325,17 +325,18 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
     packed, live = _pack(valid, (x, w, energy, weight) + (() if leaf is None else (leaf,)), size)
     (x, w, energy, weight), leaf = packed[:4], (packed[4] if leaf is not None else None)
     k_s, k_d = jax.random.split(key)
+    grid = leaf_grid(tree)                  # recording changes no spatial node
 
     def weights(c, active, carry):
         tree, p_all, leaf_all, uv_all = carry
         p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
         uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
-        here = leaf_of(tree, p) if leaf is None else _lanes(leaf, c, size)
+        here = leaf_of(tree, p, grid) if leaf is None else _lanes(leaf, c, size)
         if spatial_filter == "stochastic":
             ext = _leaf_extent(tree, here)
             jitter = jax.random.uniform(jax.random.fold_in(k_s, c), p.shape, jnp.float32)
             p = jnp.clip(_spatial_footprint(p, ext) + ext * jitter, 0.0, ONE_MINUS)
-            here = leaf_of(tree, p)
+            here = leaf_of(tree, p, grid)
         tree = _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),
                                active, spatial_filter, None, k_d)
         put = lambda all_, a: jax.lax.dynamic_update_slice_in_dim(all_, a, c * size, axis=-1)

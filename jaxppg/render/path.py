@@ -151,7 +151,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     active = state.alive & s.valid & depth_ok
     frame, wi, mid = vecmath.once(_local_frame, tris, s, d)
     g = bsdf.gather(mats, mid) if guide is None else None
-    leaf = None if guide is None else mixture.sdtree.leaf_index(guide.tree, s.p)[0]
+    leaf = None if guide is None else mixture.sdtree.leaf_index(guide.tree, s.p, guide.leaf_grid)[0]
 
     if settings.nee:
         em = vecmath.once(lights.sample_emitter, lt, tris, s.p, u[0], u[1:3])
