@@ -105,6 +105,25 @@ def hash32(x):
     return x ^ (x >> 16)
 
 
+def counter_uniforms(seed, counters, index):
+    """``[C, N]`` uniforms in [0, 1) (24 bits), one per counter ``counters [C]`` (uint32) and
+    lane id ``index [N]`` (uint32): with s = H(seed ⊕ H(c)), u = H(H(i ⊕ s) + s) / 2³² (H:
+    `hash32`). A counter-based stream, deterministic per (seed, c, i) and independent of the
+    lane order; about 20x cheaper on XLA's CPU backend than threefry."""
+    salt = hash32(seed ^ hash32(counters))[:, None]
+    bits = hash32(hash32(index[None, :] ^ salt) + salt)
+    return (bits >> 8).astype(jnp.float32) * (2.0 ** -24)
+
+
+def uniform(key, shape):
+    """``shape = (C, N)`` uniforms in [0, 1) from a JAX key: `counter_uniforms` seeded by the
+    key's bits, counters 1..C, lane ids 0..N−1 (for the large arrays ``jax.random.uniform``
+    would fill by threefry)."""
+    rows, lanes = shape
+    return counter_uniforms(jax.random.bits(key, dtype=jnp.uint32), jnp.arange(1, rows + 1, dtype=jnp.uint32),
+                            jnp.arange(lanes, dtype=jnp.uint32))
+
+
 def sincos_2pi(u):
     """``(cos 2πu, sin 2πu)`` for ``u`` in [0, 1], as vectorisable polynomials (XLA's CPU
     sin and cos cost ~4 ns each): with q = round(4u) and x = (4u − q) π/2 ∈ [−π/4, π/4],

@@ -38,3 +38,22 @@ def test_take_by_selects_equals_the_gather():
 def test_pow2_is_exact_over_the_normal_exponents():
     k = np.arange(-126, 128, dtype=np.int32)
     np.testing.assert_array_equal(np.asarray(vecmath.pow2(jnp.asarray(k))), np.ldexp(np.float32(1.0), k))
+
+
+def test_uniform_rows_are_uniform_and_uncorrelated():
+    """2^16 lanes x 3 rows: each row's 64-bin histogram passes a chi-square test, and the
+    rows (and neighbouring lanes) are uncorrelated within 5 standard errors (1/sqrt(n))."""
+    import jax
+    from scipy import stats
+
+    n = 1 << 16
+    u = np.asarray(vecmath.uniform(jax.random.key(3), (3, n)), np.float64)
+    assert u.min() >= 0.0 and u.max() < 1.0
+    for row in u:
+        counts = np.bincount((row * 64).astype(int), minlength=64)
+        assert stats.chisquare(counts).pvalue > 1e-4
+    bound = 5 / np.sqrt(n)
+    for a, b in [(u[0], u[1]), (u[1], u[2]), (u[0, :-1], u[0, 1:])]:
+        assert abs(np.corrcoef(a, b)[0, 1]) < bound
+    other = np.asarray(vecmath.uniform(jax.random.key(4), (1, n)), np.float64)[0]
+    assert abs(np.corrcoef(u[0], other)[0, 1]) < bound

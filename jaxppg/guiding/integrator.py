@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import vecmath
 from ..errors import JaxppgError
 from ..render import film as film_ops
 from ..render.camera import generate_rays
@@ -73,7 +74,7 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
     pixel = jnp.arange(spp * num_pixels, dtype=jnp.int32) % num_pixels
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      jax.random.uniform(k_jitter, (2, spp * num_pixels)))
+                                      vecmath.uniform(k_jitter, (2, spp * num_pixels)))
     guide = Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), alpha=selection_probabilities(tree, params),
                   built=built, nee_on=nee_on)
     return trace(arrays, settings, k_trace, origin, direction, guide, live)

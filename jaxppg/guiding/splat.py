@@ -184,7 +184,7 @@ def _dir_record(pool, root, uv, energy, active, directional_filter, key):
     if directional_filter == "stochastic":
         s = _side(_dir_leaf(pool, root, uv)[2])
         f = _dir_footprint(uv, s)
-        j = f + s * jax.random.uniform(key, uv.shape, jnp.float32)
+        j = f + s * vecmath.uniform(key, uv.shape)
         uv = jnp.stack([jnp.clip(j[0], 0.0, ONE_MINUS),
                         jnp.clip(j[1] - jnp.floor(j[1]), 0.0, ONE_MINUS)])
     node, q, _ = _dir_leaf(pool, root, uv)
@@ -334,7 +334,7 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
         here = leaf_of(tree, p, grid) if leaf is None else _lanes(leaf, c, size)
         if spatial_filter == "stochastic":
             ext = _leaf_extent(tree, here)
-            jitter = jax.random.uniform(jax.random.fold_in(k_s, c), p.shape, jnp.float32)
+            jitter = vecmath.uniform(jax.random.fold_in(k_s, c), p.shape)
             p = jnp.clip(_spatial_footprint(p, ext) + ext * jitter, 0.0, ONE_MINUS)
             here = leaf_of(tree, p, grid)
         tree = _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),

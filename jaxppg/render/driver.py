@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import vecmath
 from ..errors import JaxppgError
 from . import film as film_ops
 from .camera import generate_rays
@@ -50,7 +51,7 @@ def _launch(arrays, settings, width, height, m, film, key):
     pixel = jnp.arange(m * num_pixels, dtype=jnp.int32) % num_pixels
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      jax.random.uniform(k_jitter, (2, m * num_pixels)))
+                                      vecmath.uniform(k_jitter, (2, m * num_pixels)))
     radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction)
     return film_ops.accumulate(film, radiance), tally.rays
 

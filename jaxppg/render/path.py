@@ -69,18 +69,12 @@ class _State(NamedTuple):
 
 
 def _uniforms(seed, depth, index, dims):
-    """``[dims, N]`` uniforms in [0, 1) for bounce ``depth``: a counter-based hash of the path
-    ids ``index [N]`` (uint32), keyed per (seed, depth, dimension).
-
-    With s = H(seed ⊕ H(dims·depth + k + 1)) for dimension k, u = H(H(i ⊕ s) + s) / 2³²
-    (top 24 bits), ``seed`` a uint32 drawn from the path tracer's key. Deterministic per key
-    and independent of the lane order (so compaction does not change the image); about 20x
-    cheaper on the CPU than threefry.
-    """
+    """``[dims, N]`` uniforms in [0, 1) for bounce ``depth``: `vecmath.counter_uniforms` of
+    the path ids ``index [N]`` (uint32) with counters dims·depth + 1 … dims·depth + dims, and
+    ``seed`` a uint32 drawn from the path tracer's key. Independent of the lane order, so
+    compaction does not change the image."""
     counter = (depth * dims).astype(jnp.uint32) + jnp.arange(1, dims + 1, dtype=jnp.uint32)
-    salt = vecmath.hash32(seed ^ vecmath.hash32(counter))[:, None]
-    bits = vecmath.hash32(vecmath.hash32(index[None, :] ^ salt) + salt)
-    return (bits >> 8).astype(jnp.float32) * (2.0 ** -24)
+    return vecmath.counter_uniforms(seed, counter, index)
 
 
 def power_heuristic(pdf_a, pdf_b):
