@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from .. import vecmath
+
 LOSSES = ("none", "kl", "var")
 LEARNING_RATE = 0.01
 L2_WEIGHT = 0.01
@@ -183,15 +185,26 @@ def train(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
     (which the S-tree's split rule keeps to a few thousand per pass), so the work is about
     SLOTS x (steps of the busiest leaf of each group). What differs from the reference is
     only that a batch's directions were all drawn with the α of the batch's start. More than
-    ``TRAIN_SLICE`` records are trained slice after slice (sorting them all at once costs
-    more than proportionally on the CPU).
+    ``TRAIN_SLICE`` records are packed usable ones first (most records of a pass are not:
+    no light found, or no vertex) and trained slice after slice, the slices without usable
+    records skipped (sorting them all at once costs more than proportionally on the CPU).
     """
     n = samples.leaf.shape[0]
     if n <= TRAIN_SLICE:
         return _train_slice(state, samples, loss)
+    ok = usable(samples)
+    order = vecmath.live_first(ok)                 # usable records first, in record order
     slices = -(-n // TRAIN_SLICE)
-    padded = jax.tree.map(lambda a: jnp.pad(a, (0, slices * TRAIN_SLICE - n)).reshape(slices, -1), samples)
-    return jax.lax.scan(lambda st, part: (_train_slice(st, part, loss), None), state, padded)[0]
+    padded = jax.tree.map(lambda a: jnp.pad(vecmath.take(a, order), (0, slices * TRAIN_SLICE - n))
+                          .reshape(slices, -1), samples)
+    live = jnp.sum(ok)
+
+    def one(st, part):
+        index, records = part
+        return jax.lax.cond(index * TRAIN_SLICE < live, lambda st: _train_slice(st, records, loss),
+                            lambda st: st, st), None
+
+    return jax.lax.scan(one, state, (jnp.arange(slices), padded))[0]
 
 
 def _train_slice(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
