@@ -109,7 +109,7 @@ def counter_uniforms(seed, counters, index):
     """``[C, N]`` uniforms in [0, 1) (24 bits), one per counter ``counters [C]`` (uint32) and
     lane id ``index [N]`` (uint32): with s = H(seed ⊕ H(c)), u = H(H(i ⊕ s) + s) / 2³² (H:
     `hash32`). A counter-based stream, deterministic per (seed, c, i) and independent of the
-    lane order; about 20x cheaper on XLA's CPU backend than threefry."""
+    lane order; ~14x cheaper on XLA's CPU backend than threefry (0.19 against 2.6 ms for 3 x 2^16)."""
     salt = hash32(seed ^ hash32(counters))[:, None]
     bits = hash32(hash32(index[None, :] ^ salt) + salt)
     return (bits >> 8).astype(jnp.float32) * (2.0 ** -24)
