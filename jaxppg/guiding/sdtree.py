@@ -53,6 +53,9 @@ MAX_DIR_DEPTH = 20
 MAX_SPATIAL_DEPTH = 60
 # Depth of the nodes whose cells make the spatial lookup grid (`leaf_grid`): 16 per axis.
 GRID_DEPTH = 12
+_COORD_BITS = MAX_SPATIAL_DEPTH // 3            # bits per axis of a point's integer coordinates
+_GRID_SIDE = 1 << (GRID_DEPTH // 3)             # grid cells per axis
+_GRID_SHIFT = _COORD_BITS - GRID_DEPTH // 3     # coordinate bits below a grid cell's
 
 
 class SDTreeConfig(NamedTuple):
@@ -169,7 +172,7 @@ def to_cube(tree, x):
 
 def _spatial_cells(p):
     """Cube-unit points ``[3, N]`` as 2^(MAX_SPATIAL_DEPTH / 3)-bit integers (exact for p in [0, 1))."""
-    return (p * float(1 << (MAX_SPATIAL_DEPTH // 3))).astype(jnp.uint32)
+    return (p * float(1 << _COORD_BITS)).astype(jnp.uint32)
 
 
 def _spatial_descent(tree, cells, node, depth, depth_limit=MAX_SPATIAL_DEPTH):
@@ -178,7 +181,7 @@ def _spatial_descent(tree, cells, node, depth, depth_limit=MAX_SPATIAL_DEPTH):
 
     Lanes still descending at step i are all at depth i, so the split axis i mod 3 is a scalar;
     the side taken is binary digit i // 3 + 1 of the point's coordinate on that axis."""
-    bits = MAX_SPATIAL_DEPTH // 3
+    bits = _COORD_BITS
 
     def body(s):
         node, i, _ = s
@@ -195,10 +198,9 @@ def leaf_grid(tree):
     """Where lookups start: for each cell of the 16³ grid of the cube's depth-`GRID_DEPTH`
     nodes, the leaf containing it, or else that node (int32 ``[4096]``, index (x·16 + y)·16 + z).
     Valid until the S-tree changes; one descent of 4096 lanes."""
-    side = 1 << (GRID_DEPTH // 3)
-    corner = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij")).reshape(3, -1)
-    cells = jnp.asarray(corner << (MAX_SPATIAL_DEPTH // 3 - GRID_DEPTH // 3), jnp.uint32)
-    return _spatial_descent(tree, cells, jnp.zeros(side ** 3, jnp.int32), 0, GRID_DEPTH)
+    corner = np.stack(np.meshgrid(*[np.arange(_GRID_SIDE)] * 3, indexing="ij")).reshape(3, -1)
+    cells = jnp.asarray(corner << _GRID_SHIFT, jnp.uint32)
+    return _spatial_descent(tree, cells, jnp.zeros(_GRID_SIDE ** 3, jnp.int32), 0, GRID_DEPTH)
 
 
 def leaf_of(tree, p, grid=None):
@@ -208,9 +210,9 @@ def leaf_of(tree, p, grid=None):
     cells = _spatial_cells(p)
     if grid is None:
         return _spatial_descent(tree, cells, jnp.zeros(p.shape[1], jnp.int32), 0)
-    top = (cells >> (MAX_SPATIAL_DEPTH // 3 - GRID_DEPTH // 3)).astype(jnp.int32)
-    side = 1 << (GRID_DEPTH // 3)
-    return _spatial_descent(tree, cells, grid[(top[0] * side + top[1]) * side + top[2]], GRID_DEPTH)
+    top = (cells >> _GRID_SHIFT).astype(jnp.int32)
+    cell = (top[0] * _GRID_SIDE + top[1]) * _GRID_SIDE + top[2]
+    return _spatial_descent(tree, cells, grid[cell], GRID_DEPTH)
 
 
 @jax.jit
