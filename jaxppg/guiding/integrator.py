@@ -80,14 +80,15 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
     return trace(arrays, settings, k_trace, origin, direction, guide, live)
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5))
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5), donate_argnames=("tree",))
 def render_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
                   tree, film, key, count, built, nee_on, record_weight):
     """The first ``count`` (≤ ``passes``, traced) passes of a batch, sppPerPass paths per
     pixel each, traced with the guide as one compacted wavefront. In a learning iteration
     (``settings.record_vertices > 0``) their vertex records are splatted into the building
     trees and train α. Returns the tree, the film, the batch's `Tally` and the number of
-    records rejected."""
+    records rejected. ``tree`` is donated (its buffers become the returned tree's: without
+    that, XLA copies every array of it, ~50 MB at the default capacities, on every call)."""
     m = params.spp_per_pass
     k_trace, k_splat = jax.random.split(key)
     radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
