@@ -54,7 +54,7 @@ def _furnace_records(tmp_path, nee, guided, spp=64, seed=1, raw=False):
     k = MAX_DEPTH - 1
     radiance = np.asarray(data.irradiance * rec.pdf.reshape(-1)).reshape(k, n)
     product = np.asarray(data.selection.product).reshape(k, n)
-    f_cos = np.asarray(rec.f_cos).mean(axis=1)
+    f_cos = np.asarray(rec.f_cos).mean(axis=0)
     return radiance, product, f_cos, np.asarray(rec.valid)
 
 

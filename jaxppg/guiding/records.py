@@ -3,7 +3,8 @@
 A pass keeps, for the first K vertices of each of its paths, ``[K, N]`` arrays (N lanes) of
 what the vertex knew when it sampled its continuation direction ω: position, ω, the
 throughput *after* the vertex (β·f·cos/p_final), f·cos, p_final, p_bsdf, p_guide, its leaf,
-whether the lobe was a delta, and which path it belongs to. Row i is in the lane order of
+whether the lobe was a delta, and which path it belongs to (vectors channel first,
+``[3, K, N]``, so that flattening them to ``[3, K·N]`` moves no data). Row i is in the lane order of
 bounce i (a compacted wavefront moves paths between lanes), ``path[i]`` says whose vertex
 each lane holds. Every radiance contribution c found later along a path is credited to the
 vertices before it, in path order: ``credit[e, :, path] += c`` means "for that path's
@@ -31,10 +32,10 @@ MIN_THROUGHPUT_PDF = 1e-4
 
 
 class VertexRecords(NamedTuple):
-    position: jnp.ndarray    # [K, 3, N]
-    direction: jnp.ndarray   # [K, 3, N]
-    throughput: jnp.ndarray  # [K, 3, N] after the vertex's sampling weight
-    f_cos: jnp.ndarray       # [K, 3, N]
+    position: jnp.ndarray    # [3, K, N]
+    direction: jnp.ndarray   # [3, K, N]
+    throughput: jnp.ndarray  # [3, K, N] after the vertex's sampling weight
+    f_cos: jnp.ndarray       # [3, K, N]
     pdf: jnp.ndarray         # [K, N] p_final
     p_bsdf: jnp.ndarray      # [K, N]
     p_guide: jnp.ndarray     # [K, N]
@@ -47,7 +48,7 @@ class VertexRecords(NamedTuple):
 
 def empty(max_vertices: int, n: int) -> VertexRecords:
     k = max_vertices
-    z3 = jnp.zeros((k, 3, n), jnp.float32)
+    z3 = jnp.zeros((3, k, n), jnp.float32)
     z = jnp.zeros((k, n), jnp.float32)
     return VertexRecords(position=z3, direction=z3, throughput=z3, f_cos=z3, pdf=z, p_bsdf=z,
                          p_guide=z, leaf=jnp.zeros((k, n), jnp.int32), delta=jnp.zeros((k, n), bool),
@@ -86,10 +87,11 @@ def add_bounce(rec: VertexRecords, bounce: BounceRecord, offset) -> VertexRecord
     slot = jnp.minimum(bounce.index, k - 1)
     keep = bounce.keep & (bounce.index < k)
 
-    def put(arr, value):             # one [1, ..., n] block: no copy of the whole row
-        start = (slot,) + (0,) * (arr.ndim - 2) + (offset,)
-        old = jax.lax.dynamic_slice(arr, start, (1,) + arr.shape[1:-1] + keep.shape)
-        new = jnp.where(keep, jnp.asarray(value, arr.dtype)[None], old)
+    def put(arr, value):             # one [(3,) 1, n] block: no copy of the whole row
+        start = (0,) * (arr.ndim - 2) + (slot, offset)
+        old = jax.lax.dynamic_slice(arr, start, arr.shape[:-2] + (1,) + keep.shape)
+        value = jnp.broadcast_to(jnp.asarray(value, arr.dtype), arr.shape[:-2] + keep.shape)
+        new = jnp.where(keep, value[..., None, :], old)
         return jax.lax.dynamic_update_slice(arr, new, start)
 
     rec = rec._replace(valid=put(rec.valid, True),
@@ -117,23 +119,33 @@ class Training(NamedTuple):
 
 
 def _flat(a):
-    """``[K, N] -> [K·N]``, ``[K, 3, N] -> [3, K·N]`` (vertex-major within each path batch)."""
-    return a.reshape(-1) if a.ndim == 2 else jnp.moveaxis(a, 1, 0).reshape(a.shape[1], -1)
+    """``[K, N] -> [K·N]``, ``[3, K, N] -> [3, K·N]`` (vertex-major within each path batch)."""
+    return a.reshape(a.shape[:-2] + (-1,))
 
 
 def training_data(rec: VertexRecords, record_weight) -> Training:
-    """Local radiance at every vertex, as D-tree records and α samples (all finite)."""
-    by_path = jnp.cumsum(rec.credit[::-1], axis=0)[::-1][1:]        # Σ_{e > i} credit[e]
-    later = jnp.take_along_axis(by_path, rec.path[:, None, :], axis=2)  # into each row's lanes
-    per_channel = rec.valid[:, None] & (rec.throughput * rec.pdf[:, None] > MIN_THROUGHPUT_PDF)
-    local = jnp.where(per_channel, later / jnp.where(per_channel, rec.throughput, 1.0), 0.0)
-    radiance = vecmath.mean3(jnp.moveaxis(local, 1, 0))
+    """Local radiance at every vertex, as D-tree records and α samples (all finite).
+
+    Row by row (K is small and static): the radiance after vertex i is Σ_{e > i} credit[e],
+    gathered from the paths' slots into the row's lanes."""
+    k = rec.pdf.shape[0]
+    after = [rec.credit[k]] * k                               # Σ_{e > i} credit[e], per path
+    for i in reversed(range(k - 1)):
+        after[i] = after[i + 1] + rec.credit[i + 1]
+    radiance, product = [], []
+    for i in range(k):
+        later = jnp.take_along_axis(after[i], rec.path[i][None, :], axis=1)   # into the row's lanes
+        throughput = rec.throughput[:, i]
+        per_channel = rec.valid[i] & (throughput * rec.pdf[i] > MIN_THROUGHPUT_PDF)
+        local = jnp.where(per_channel, later / jnp.where(per_channel, throughput, 1.0), 0.0)
+        radiance.append(vecmath.mean3(local))
+        product.append(vecmath.mean3(local * rec.f_cos[:, i]))
+    radiance, product = jnp.stack(radiance), jnp.stack(product)
     has_pdf = rec.valid & (rec.pdf > 0)
     irradiance = jnp.where(has_pdf, radiance / jnp.where(has_pdf, rec.pdf, 1.0), 0.0)
     ok = has_pdf & jnp.isfinite(irradiance) & jnp.isfinite(radiance)
-    product = jnp.where(ok, vecmath.mean3(jnp.moveaxis(local * rec.f_cos, 1, 0)), 0.0)
     selection = SelectionSamples(leaf=_flat(rec.leaf), weight=_flat(jnp.where(ok, record_weight, 0.0)),
-                                 product=_flat(product), sample_pdf=_flat(rec.pdf),
+                                 product=_flat(jnp.where(ok, product, 0.0)), sample_pdf=_flat(rec.pdf),
                                  p_bsdf=_flat(rec.p_bsdf), p_guide=_flat(rec.p_guide))
     return Training(position=_flat(rec.position), direction=_flat(rec.direction),
                     irradiance=_flat(jnp.where(ok, irradiance, 0.0)),
