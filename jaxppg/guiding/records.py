@@ -103,10 +103,13 @@ def add_bounce(rec: VertexRecords, bounce: BounceRecord, offset) -> VertexRecord
 
 def credit(rec: VertexRecords, before, contribution, path) -> VertexRecords:
     """Credit ``contribution [3, n]`` of paths ``path [n]`` to their vertices with index <
-    ``before`` (≥ 0; a traced scalar or one index per lane ``[n]``)."""
-    slot = jnp.clip(jnp.broadcast_to(before, path.shape), 0, rec.credit.shape[0] - 1)
-    return rec._replace(credit=rec.credit.at[slot[None, :], jnp.arange(3)[:, None], path[None, :]].add(
-        contribution, mode="drop"))
+    ``before`` (≥ 0; a traced scalar or one index per lane ``[n]``). One scatter-add into the
+    flattened credit array (flat indices: XLA builds no index tuples)."""
+    slots, _, lanes = rec.credit.shape
+    slot = jnp.clip(jnp.broadcast_to(before, path.shape), 0, slots - 1)
+    flat = (slot[None, :] * 3 + jnp.arange(3, dtype=jnp.int32)[:, None]) * lanes + path[None, :]
+    summed = rec.credit.reshape(-1).at[flat].add(contribution, mode="drop")
+    return rec._replace(credit=summed.reshape(rec.credit.shape))
 
 
 class Training(NamedTuple):
