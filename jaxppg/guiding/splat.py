@@ -159,7 +159,8 @@ def _dir_box(pool, root, uv, energy, active):
     _, _, depth = _dir_leaf(pool, root, uv)
     s = _side(depth)
     f = _dir_footprint(uv, s)
-    area, node, q, ch = _dir_cells(pool, root, f, depth)
+    # once: XLA would recompute the cells inside each consumer (splat, walk mask, packing)
+    area, node, q, ch = vecmath.once(_dir_cells, pool, root, f, depth)
     covered = area >= s * s
     sums = _add_quadrant(pool.sums, node, q, energy * area / (s * s),
                          active & (area > 0) & ((ch < 0) | covered))
