@@ -214,6 +214,13 @@ def _spatial_footprint(p, ext):
     return jnp.clip(p - 0.5 * ext, 0.0, 1.0 - ext)
 
 
+def _jittered(tree, p, leaf, key):
+    """The stochastic spatial filter's point: ``p`` moved uniformly within the footprint
+    (the size of its ``leaf``, kept inside the cube)."""
+    ext = _leaf_extent(tree, leaf)
+    return jnp.clip(_spatial_footprint(p, ext) + ext * vecmath.uniform(key, p.shape), 0.0, ONE_MINUS)
+
+
 def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, key):
     """Exact box filter over the S-tree leaves (``leaf`` holds ``p``): stackless depth-first
     walk, nested D-tree splats."""
@@ -334,9 +341,8 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
         uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
         here = leaf_of(tree, p, grid) if leaf is None else _lanes(leaf, c, size)
         if spatial_filter == "stochastic":
-            ext = _leaf_extent(tree, here)
-            jitter = vecmath.uniform(jax.random.fold_in(k_s, c), p.shape)
-            p = jnp.clip(_spatial_footprint(p, ext) + ext * jitter, 0.0, ONE_MINUS)
+            # once: XLA would recompute the jitter inside each consumer (lookup, output)
+            p = vecmath.once(_jittered, tree, p, here, jax.random.fold_in(k_s, c))
             here = leaf_of(tree, p, grid)
         tree = _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),
                                active, spatial_filter, None, k_d)
