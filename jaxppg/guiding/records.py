@@ -4,9 +4,9 @@ A pass keeps, for the first K vertices of each of its paths, ``[K, N]`` arrays (
 what the vertex knew when it sampled its continuation direction ω: position, ω, the
 throughput *after* the vertex (β·f·cos/p_final), f·cos, p_final, p_bsdf, p_guide, its leaf,
 whether the lobe was a delta, and which path it belongs to (vectors channel first,
-``[3, K, N]``, so that flattening them to ``[3, K·N]`` moves no data). Row i is in the lane order of
-bounce i (a compacted wavefront moves paths between lanes), ``path[i]`` says whose vertex
-each lane holds. Every radiance contribution c found later along a path is credited to the
+``[3, K, N]``, so that flattening them to ``[3, K·N]`` moves no data). Row i is in the lane
+order of bounce i (a compacted wavefront moves paths between lanes), ``path[i]`` says whose
+vertex each lane holds. Every radiance contribution c found later along a path is credited to the
 vertices before it, in path order: ``credit[e, :, path] += c`` means "for that path's
 vertices with index < e", and the radiance arriving after vertex i is the exclusive reverse
 cumulative sum Σ_{e > i} credit[e].
