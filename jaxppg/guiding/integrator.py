@@ -8,7 +8,8 @@ records are splatted into the building trees and train α after the batch; the f
 iteration learns nothing and traces up to `MAX_PATHS_PER_LAUNCH` paths without records. Iteration 0
 samples the BSDF alone. The final image combines the iterations' images (`combine`), with
 each iteration's variance estimate and weight in the stats. Compilation (of both pass
-functions, refine and build) is timed apart from rendering.
+functions, refine, build, the iteration's estimates and the combination) is timed apart
+from rendering; nothing else is compiled inside the timed loop.
 
 NEE: `never`, `always`, or `kickstart` (on for the first 128 spp; records made while it is on
 get statistical weight ½).
@@ -82,15 +83,16 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
 
 @partial(jax.jit, static_argnums=(1, 2, 3, 4, 5), donate_argnames=("tree",))
 def render_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
-                  tree, film, key, count, built, nee_on, record_weight):
+                  tree, film, root, first_pass, count, built, nee_on, record_weight):
     """The first ``count`` (≤ ``passes``, traced) passes of a batch, sppPerPass paths per
-    pixel each, traced with the guide as one compacted wavefront. In a learning iteration
+    pixel each, traced with the guide as one compacted wavefront, with the key
+    fold_in(root, first_pass) (the number of passes done before). In a learning iteration
     (``settings.record_vertices > 0``) their vertex records are splatted into the building
     trees and train α. Returns the tree, the film, the batch's `Tally` and the number of
     records rejected. ``tree`` is donated (its buffers become the returned tree's: without
     that, XLA copies every array of it, ~50 MB at the default capacities, on every call)."""
     m = params.spp_per_pass
-    k_trace, k_splat = jax.random.split(key)
+    k_trace, k_splat = jax.random.split(jax.random.fold_in(root, first_pass))
     radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
                                          k_trace, built, nee_on, live=count * m * width * height)
     rejected = jnp.int32(0)
@@ -106,17 +108,51 @@ def _batch_size(num_pixels, spp_per_pass, max_paths, planned=None):
     return cap if planned is None else max(1, min(cap, planned))
 
 
+def _iteration_estimates(film):
+    """An iteration's pixel estimates ``[3, P]``, their variance (sample variance / N) and
+    its variance estimate σ² (`combine.iteration_variance`)."""
+    return (film_ops.mean(film), film_ops.sample_variance(film) / jnp.maximum(film.samples, 1),
+            combine.iteration_variance(film))
+
+
+def _tree_size(tree):
+    """Spatial leaves and sampling D-tree nodes in use."""
+    return jnp.sum(sdtree.is_leaf(tree)), tree.sampling.count
+
+
 class _Compiled:
-    """A render's compiled functions: `render_passes` for the learning and for the final
-    iteration, compiled when first needed, and refine and build; the seconds spent
-    compiling are kept apart from render time."""
+    """A render's compiled functions, each compiled when first needed (ahead of time, for
+    the example arguments' shapes) and the seconds spent compiling kept apart from render
+    time: `render_passes` for the learning and for the final iteration, refine and build,
+    an iteration's estimates, the tree's size and the combination of n iterations."""
 
     def __init__(self, scene, settings, params, tree, film, root, learning_size, final_size):
         self.scene, self.settings, self.params = scene, settings, params
         self.example = (tree, film, root)
         self.size = {True: learning_size, False: final_size}
         self.seconds = 0.0
-        self._passes = {}
+        self._functions = {}
+
+    def _ahead(self, name, lowered):
+        """The executable of ``lowered()`` (a `jax.stages.Lowered`), compiled once per ``name``."""
+        if name not in self._functions:
+            t0 = time.perf_counter()
+            self._functions[name] = lowered().compile()
+            self.seconds += time.perf_counter() - t0
+        return self._functions[name]
+
+    def before_rendering(self, learning: bool, iterations):
+        """Compile what the render calls, before its clock starts: compiling while the device
+        works would hide that work from the clock (compile time is subtracted). The
+        combination is compiled here when the number of ``iterations`` is known."""
+        self.refinement()
+        if learning:
+            self.passes(learning=True)
+        self.passes(learning=False)
+        self.estimates()
+        self.tree_size()
+        if iterations is not None:
+            self.combination(iterations)
 
     def refinement(self):
         """Compile refine and build (jitted, cached by JAX) on a refinement of the empty tree."""
@@ -129,16 +165,25 @@ class _Compiled:
 
     def passes(self, learning: bool):
         """`render_passes` of a learning (vertex records kept) or the final iteration."""
-        if learning not in self._passes:
-            t0 = time.perf_counter()
-            settings = self.settings if learning else self.settings._replace(record_vertices=0)
-            scene, (tree, film, root) = self.scene, self.example
-            self._passes[learning] = render_passes.lower(
-                scene.arrays, settings, self.params, scene.width, scene.height, self.size[learning],
-                tree, film, root, jnp.int32(1), jnp.asarray(False), jnp.asarray(False),
-                jnp.float32(1.0)).compile()
-            self.seconds += time.perf_counter() - t0
-        return self._passes[learning]
+        settings = self.settings if learning else self.settings._replace(record_vertices=0)
+        scene, (tree, film, root) = self.scene, self.example
+        return self._ahead(("passes", learning), lambda: render_passes.lower(
+            scene.arrays, settings, self.params, scene.width, scene.height, self.size[learning],
+            tree, film, root, np.int32(0), np.int32(1), np.bool_(False), np.bool_(False), np.float32(1.0)))
+
+    def estimates(self):
+        return self._ahead("estimates", lambda: jax.jit(_iteration_estimates).lower(self.example[1]))
+
+    def tree_size(self):
+        return self._ahead("tree size", lambda: jax.jit(_tree_size).lower(self.example[0]))
+
+    def combination(self, n):
+        """`combine.combine` of n iterations' estimates (lists of ``[3, P]`` arrays)."""
+        pixels, mode = self.example[1].sum, self.params.sample_combination
+        stacked = lambda images, variances, spp, sigma2: combine.combine(
+            jnp.stack(images), jnp.stack(variances), spp, sigma2, mode)
+        return self._ahead(("combination", n), lambda: jax.jit(stacked).lower(
+            [pixels] * n, [pixels] * n, np.zeros(n, np.int32), np.zeros(n, np.float32)))
 
 
 def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
@@ -148,11 +193,6 @@ def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
     if settings.max_depth < 0:
         return UNBOUNDED_RECORDED_VERTICES
     return max(1, settings.max_depth - 1)
-
-
-def _tree_size(tree):
-    leaves = int(jnp.sum(sdtree.is_leaf(tree)))
-    return leaves, int(tree.sampling.count)
 
 
 def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="never", seed=0,
@@ -177,12 +217,11 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
                                      None if plan is None else max(plan[:-1], default=1)),
                          _batch_size(width * height, m, MAX_PATHS_PER_LAUNCH,
                                      None if plan is None else plan[-1]))
-    compiled.refinement()
-    if plan is None or len(plan) > 1:
-        compiled.passes(learning=True)
+    compiled.before_rendering(learning=plan is None or len(plan) > 1,
+                              iterations=None if plan is None else len(plan))
     bar = progress if progress is not None else Progress(None if plan is None else total_passes * m, seconds)
     images, image_variances, spps, variances, iterations = [], [], [], [], []
-    done_passes, rays, rejected, k = 0, 0, jnp.int32(0), 0
+    done_passes, rays, rejected, k = 0, 0, [], 0
     t_start, compiled_before = time.perf_counter(), compiled.seconds
     elapsed = lambda: time.perf_counter() - t_start - (compiled.seconds - compiled_before)
     kickstart_passes = KICKSTART_SPP // m if nee == "kickstart" else 0
@@ -197,7 +236,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         t_iter = time.perf_counter()
         compile_before = compiled.seconds
         tree, refine_stats = refine.refine(tree, k, m, params.s_tree_threshold, params.d_tree_threshold)
-        built = jnp.asarray(k > 0)
+        built = np.bool_(k > 0)
         film = film_ops.empty_film(width * height)
         tallies, p = [], 0
 
@@ -216,22 +255,23 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
                 step = min(step, kickstart_passes - done_passes)
             record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
             tree, film, tally, rej = compiled.passes(not final)(
-                scene.arrays, tree, film, jax.random.fold_in(root, done_passes), jnp.int32(step),
-                built, jnp.asarray(nee_on), jnp.float32(record_weight))
+                scene.arrays, tree, film, root, np.int32(done_passes), np.int32(step), built,
+                np.bool_(nee_on), np.float32(record_weight))
             if final and (plan is None or bar.enabled):
                 film.samples.block_until_ready()   # the time check needs the work done
-            rejected = rejected + rej
+            rejected.append(rej)
             tallies.append(tally)
             p += step
             done_passes += step
             bar.update(done_passes * m)
         if not final:
             tree = refine.build(tree)
-        images.append(film_ops.mean(film))
-        image_variances.append(film_ops.sample_variance(film) / jnp.maximum(film.samples, 1))
+        image, image_variance, variance = compiled.estimates()(film)
+        images.append(image)
+        image_variances.append(image_variance)
         spps.append(int(film.samples))
-        variances.append(float(combine.iteration_variance(film)))
-        leaves, nodes = _tree_size(tree)
+        variances.append(float(variance))
+        leaves, nodes = map(int, compiled.tree_size()(tree))
         rays += sum(int(t.rays) for t in tallies)
         alpha_count = sum(int(t.vertices) for t in tallies)
         alpha_sum = sum(float(t.alpha_sum) for t in tallies)
@@ -249,16 +289,16 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             left = sum(plan[k:])
             if schedule.stop_learning(variances, plan[:k], left):
                 plan = plan[:k] + [left]
-    image, variance, weights = combine.combine(jnp.stack(images), jnp.stack(image_variances),
-                                               jnp.asarray(spps), jnp.asarray(variances),
-                                               params.sample_combination)
+    image, variance, weights = compiled.combination(len(images))(
+        images, image_variances, np.asarray(spps, np.int32), np.asarray(variances, np.float32))
+    jax.block_until_ready((image, variance))
     render_seconds = elapsed()
     bar.close()
     for it, w in zip(iterations, np.asarray(weights)):
         it["weight"] = float(w)
     stats = run_stats(scene, "ppg", settings, done_passes * m, compiled.seconds, render_seconds,
                       nee, seed, rays)
-    stats.update(rejected_records=int(rejected), iterations=iterations,
+    stats.update(rejected_records=sum(int(r) for r in rejected), iterations=iterations,
                  parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
     as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, width, height)), posinf=0.0)
     return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=tree)

@@ -57,7 +57,7 @@ def refine(tree, iteration_k, spp_per_pass, s_tree_threshold=4000.0, d_tree_thre
     ``spp_per_pass`` and the thresholds are Python numbers: the split threshold is computed
     on the host like the reference's; the rest is one jitted call."""
     thr = split_threshold(iteration_k, spp_per_pass, s_tree_threshold)
-    return _refine(tree, jnp.float32(thr), jnp.float32(d_tree_threshold))
+    return _refine(tree, np.float32(thr), np.float32(d_tree_threshold))
 
 
 @jax.jit

@@ -2,7 +2,8 @@
 
 Each launch traces m·P paths (P pixels, m the largest divisor of the spp budget with
 m·P ≤ `MAX_PATHS_PER_LAUNCH`) in one compiled call, so the program is compiled once per
-scene and configuration; compile time is measured apart from render time.
+scene and configuration; compile time is measured apart from render time (nothing is
+compiled inside the timed loop: each launch's key is folded in the compiled call).
 """
 import time
 
@@ -46,7 +47,9 @@ def path_settings(scene, nee: str) -> PathSettings:
                         nee=nee == "always")
 
 
-def _launch(arrays, settings, width, height, m, film, key):
+def _launch(arrays, settings, width, height, m, film, root, launch):
+    """Launch number ``launch``: m samples per pixel with the key fold_in(root, launch)."""
+    key = jax.random.fold_in(root, launch)
     num_pixels = width * height
     pixel = jnp.arange(m * num_pixels, dtype=jnp.int32) % num_pixels
     k_jitter, k_trace = jax.random.split(key)
@@ -102,7 +105,7 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     root = jax.random.key(seed)
 
     t0 = time.perf_counter()
-    compiled = _launch_jit.lower(scene.arrays, settings, width, height, m, film, root).compile()
+    compiled = _launch_jit.lower(scene.arrays, settings, width, height, m, film, root, np.int32(0)).compile()
     compile_seconds = time.perf_counter() - t0
 
     bar = progress if progress is not None else Progress(spp, seconds)
@@ -113,16 +116,17 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
             break
         if seconds is not None and launches > 0 and time.perf_counter() - t0 >= seconds:
             break
-        film, launch_rays = compiled(scene.arrays, film, jax.random.fold_in(root, launches))
+        film, launch_rays = compiled(scene.arrays, film, root, np.int32(launches))
         rays.append(launch_rays)
         launches += 1
         if bar.enabled or seconds is not None:
             film.samples.block_until_ready()
         bar.update(launches * m)
-    image = np.asarray(film_ops.to_image(film_ops.mean(film), width, height))
+    jax.block_until_ready(film)
     render_seconds = time.perf_counter() - t0
     bar.close()
     stats = run_stats(scene, "path", settings, launches * m, compile_seconds, render_seconds,
                       nee, seed, int(sum(int(r) for r in rays)))
+    image = np.asarray(film_ops.to_image(film_ops.mean(film), width, height))
     stats["rejected_samples"] = int(film.rejected)
     return image, stats, film
