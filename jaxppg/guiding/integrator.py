@@ -266,11 +266,11 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             bar.update(done_passes * m)
         if not final:
             tree = refine.build(tree)
-        image, image_variance, variance = compiled.estimates()(film)
+        image, image_variance, sigma2 = compiled.estimates()(film)
         images.append(image)
         image_variances.append(image_variance)
         spps.append(int(film.samples))
-        variances.append(float(variance))
+        variances.append(float(sigma2))
         leaves, nodes = map(int, compiled.tree_size()(tree))
         rays += sum(int(t.rays) for t in tallies)
         alpha_count = sum(int(t.vertices) for t in tallies)
