@@ -81,21 +81,22 @@ _ROW_FIELDS = ("position", "direction", "throughput", "f_cos", "pdf", "p_bsdf", 
 
 
 def add_bounce(rec: VertexRecords, bounce: BounceRecord, offset) -> VertexRecords:
-    """Write the bounce's vertex into lanes ``offset, offset + 1, …`` of its row (ignored
-    when the index is ≥ K) and credit its contributions."""
+    """Write the bounce's vertex into lanes ``offset, offset + 1, …`` of its row (nothing
+    when the index is ≥ K) and credit its contributions. Each row's lanes are written once
+    (by its bounce), over zeros: the lanes that keep no vertex are written as zeros."""
     k = rec.pdf.shape[0]
-    slot = jnp.minimum(bounce.index, k - 1)
-    keep = bounce.keep & (bounce.index < k)
 
-    def put(arr, value):             # one [(3,) 1, n] block: no copy of the whole row
-        start = (0,) * (arr.ndim - 2) + (slot, offset)
-        old = jax.lax.dynamic_slice(arr, start, arr.shape[:-2] + (1,) + keep.shape)
-        value = jnp.broadcast_to(jnp.asarray(value, arr.dtype), arr.shape[:-2] + keep.shape)
-        new = jnp.where(keep, value[..., None, :], old)
-        return jax.lax.dynamic_update_slice(arr, new, start)
+    def write(rec):
+        def put(arr, value):         # one [(3,) 1, n] block: no copy of the whole row
+            value = jnp.broadcast_to(jnp.asarray(value, arr.dtype), arr.shape[:-2] + bounce.keep.shape)
+            new = jnp.where(bounce.keep, value, jnp.zeros((), arr.dtype))
+            start = (0,) * (arr.ndim - 2) + (bounce.index, offset)
+            return jax.lax.dynamic_update_slice(arr, new[..., None, :], start)
 
-    rec = rec._replace(valid=put(rec.valid, True),
-                       **{f: put(getattr(rec, f), getattr(bounce, f)) for f in _ROW_FIELDS})
+        return rec._replace(valid=put(rec.valid, True),
+                            **{f: put(getattr(rec, f), getattr(bounce, f)) for f in _ROW_FIELDS})
+
+    rec = jax.lax.cond(bounce.index < k, write, lambda rec: rec, rec)
     for j in range(2):
         rec = credit(rec, bounce.before[j], bounce.contribution[j], bounce.path)
     return rec

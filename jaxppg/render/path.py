@@ -229,8 +229,9 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     A loop over the chunks reads each from the (read-only) batch and writes the new chunk
     into fresh buffers, in place since they alias nothing (stacking the chunks as a ``scan``
     output instead costs a transpose of the whole batch per field); the tally and the vertex
-    records are carried too (a chunk's `records.BounceRecord` is written after the ``cond``
-    that skips dead chunks; a skipped chunk records nothing and is copied through)."""
+    records are carried too, through the ``cond`` that skips dead chunks: a live chunk writes
+    its `records.BounceRecord` inside it, a dead one records nothing and costs nothing (a
+    learning call's first iterations trace 1–4 passes in a batch sized for 8)."""
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
@@ -241,15 +242,14 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
                  for f in _LANE_FIELDS}
         sub = state._replace(tally=tally, records=None, **lanes)
 
-        def traced(sub):
+        def traced(sub, rec):
             out, bounce = _bounce(scene, settings, guide, key, sub)
-            return out.tally, bounce, {f: getattr(out, f) for f in _LANE_FIELDS}
+            if bounce is not None:
+                rec = records.add_bounce(rec, bounce, c * CHUNK)
+            return out.tally, rec, {f: getattr(out, f) for f in _LANE_FIELDS}
 
-        nothing = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(traced, sub)[1])
-        tally, bounce, out = jax.lax.cond(c * CHUNK < live, traced,
-                                          lambda sub: (sub.tally, nothing, lanes), sub)
-        if bounce is not None:
-            rec = records.add_bounce(rec, bounce, c * CHUNK)
+        tally, rec, out = jax.lax.cond(c * CHUNK < live, traced,
+                                       lambda sub, rec: (sub.tally, rec, lanes), sub, rec)
         new = {f: jax.lax.dynamic_update_slice_in_dim(new[f], out[f], c * CHUNK, axis=-1) for f in new}
         return tally, rec, new
 
