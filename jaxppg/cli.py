@@ -6,11 +6,19 @@
 
 Writes IMAGE.exr and a tonemapped IMAGE.png beside it; bad input prints one message and
 exits with status 2.
+
+Compiled programs are kept on disk between runs (JAX's persistent compilation cache), as
+Mitsuba 3 keeps its kernels in ~/.drjit: in `JAXPPG_CACHE_DIR`, by default
+``$XDG_CACHE_HOME/jaxppg`` (``~/.cache/jaxppg``); set it empty to switch that off. A cache that
+JAX_COMPILATION_CACHE_DIR names is left as it is.
 """
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
+
+import jax
 
 from . import api, io
 from .guiding import parameters
@@ -76,6 +84,17 @@ def _render(args):
           f"compile {stats['compile_seconds']:.1f} s, {stats['device']})")
 
 
+def _use_compile_cache():
+    """Point JAX's persistent compilation cache at `JAXPPG_CACHE_DIR` (see the module
+    docstring); JAX caches the programs that take a second or more to compile."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jaxppg"
+    folder = os.environ.get("JAXPPG_CACHE_DIR", str(default))
+    if folder:
+        jax.config.update("jax_compilation_cache_dir", folder)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"jaxppg: warning: {message}", file=sys.stderr)
 
@@ -85,6 +104,7 @@ def main(argv=None):
     try:
         args = _parser().parse_args(argv)
         if args.command == "render":
+            _use_compile_cache()
             _render(args)
     except JaxppgError as e:
         print(f"jaxppg: error: {e}", file=sys.stderr)

@@ -85,3 +85,23 @@ def test_bad_scene_from_the_shell_has_no_traceback(tmp_path):
                          capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 2
     assert "Traceback" not in run.stderr and "bad.xml" in run.stderr and "teapot" in run.stderr
+
+
+def test_compiled_programs_are_kept_on_disk_between_runs(tmp_path):
+    """The command line keeps its compiled programs in ~/.cache/jaxppg: the first run writes
+    the path tracer's launch there, a second run finds everything it needs (writes nothing
+    new) and renders the same image."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAXPPG_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR", "XDG_CACHE_HOME")}
+    env["HOME"] = str(tmp_path)
+    cache = tmp_path / ".cache" / "jaxppg"
+    entries, images = [], []
+    for run in range(2):
+        out = tmp_path / f"run{run}.exr"
+        subprocess.run([sys.executable, "-m", "jaxppg.cli", "render", "--spp", "2", "--set", "res=8",
+                        "--out", str(out)], check=True, capture_output=True, env=env, cwd=tmp_path)
+        entries.append(sorted(p.name for p in cache.iterdir()))
+        images.append(io.read_exr(out))
+    assert any("launch" in name for name in entries[0]), entries[0]
+    assert entries[1] == entries[0]
+    np.testing.assert_array_equal(images[0], images[1])
