@@ -80,13 +80,20 @@ def take(table, index):
     return jnp.stack([row[index] for row in table])
 
 
-def live_first(mask):
-    """The permutation ``perm [N]`` that puts the lanes where ``mask`` holds first, both parts
-    in their original order (a stable partition): ``take(x, perm)`` packs them."""
+def live_first(mask, then=None):
+    """The permutation ``perm [N]`` that puts the lanes where ``mask`` holds first, then (given
+    ``then``) those where ``then`` holds, then the rest, each part in its original order (a
+    stable partition): ``take(x, perm)`` packs them."""
     n = mask.shape[0]
-    live = jnp.cumsum(mask.astype(jnp.int32))
     lane = jnp.arange(n, dtype=jnp.int32)
-    pos = jnp.where(mask, live - 1, live[-1] + lane - live)
+    first = jnp.cumsum(mask.astype(jnp.int32))          # inclusive counts
+    if then is None:
+        pos = jnp.where(mask, first - 1, first[-1] + lane - first)
+    else:
+        then = then & ~mask
+        second = jnp.cumsum(then.astype(jnp.int32))
+        rest = first[-1] + second[-1] + lane - first - second
+        pos = jnp.where(mask, first - 1, jnp.where(then, first[-1] + second - 1, rest))
     return jnp.zeros(n, jnp.int32).at[pos].set(lane, unique_indices=True)
 
 

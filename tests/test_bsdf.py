@@ -30,7 +30,6 @@ def _padded(fn):
 
 
 EVAL_PDF = _padded(bsdf.eval_pdf)
-PDF = _padded(bsdf.pdf)
 SAMPLE = _padded(bsdf.sample)
 CU = (0.200438, 0.924033, 1.10221)     # copper-like complex IOR, rgb
 CU_K = (3.91295, 2.45285, 2.14219)
@@ -175,7 +174,7 @@ def test_pack_materials_table():
     m = len(SPECS)
     assert mats.kind.shape == (m,) and mats.reflectance.shape == (3, m)
     assert mats.kind.dtype == jnp.int32 and mats.alpha.dtype == jnp.float32
-    smooth = np.asarray(bsdf.is_smooth(mats, jnp.arange(m)))
+    smooth = np.asarray(bsdf.is_smooth(bsdf.gather(mats, jnp.arange(m))))
     assert [not s for s in smooth] == [sid in DELTA for sid in SPEC_IDS]
 
 
@@ -308,8 +307,8 @@ def _pdf_at(mats, wi):
     """The pdf for a fixed wi as a function of directions ``[3, K]``."""
     def pdf_at(dirs):
         k = dirs.shape[1]
-        return PDF(mats, jnp.zeros(k, jnp.int32), jnp.asarray(np.repeat(wi[:, None], k, 1)),
-                   jnp.asarray(dirs))
+        return EVAL_PDF(mats, jnp.zeros(k, jnp.int32), jnp.asarray(np.repeat(wi[:, None], k, 1)),
+                        jnp.asarray(dirs))[1]
     return pdf_at
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from estimates import load
 from jaxppg.guiding import records, sdtree
-from jaxppg.guiding.mixture import Guide
+from jaxppg.guiding.mixture import make_guide
 from jaxppg.render.camera import generate_rays
 from jaxppg.render.driver import path_settings
 from jaxppg.render.path import trace
@@ -40,8 +40,7 @@ def _furnace_records(tmp_path, nee, guided, spp=64, seed=1, raw=False):
     settings = path_settings(scene, nee)._replace(record_vertices=MAX_DEPTH - 1)
     config = sdtree.SDTreeConfig(spatial_capacity=15, dir_capacity=64)
     tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
-    guide = Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), alpha=jnp.full((15,), 0.5), built=jnp.asarray(guided),
-                  nee_on=jnp.asarray(nee == "always"))
+    guide = make_guide(tree, jnp.full((15,), 0.5), jnp.asarray(guided), jnp.asarray(nee == "always"))
     n = scene.width * scene.height * spp
     pixel = jnp.arange(n, dtype=jnp.int32) % (scene.width * scene.height)
     key = jax.random.key(seed)

@@ -158,7 +158,7 @@ def test_directional_box_equals_brute_force_overlaps_on_a_mixed_tree():
 @pytest.mark.parametrize("trees, sf, df", [("spatial", "box", "nearest"), ("directional", "nearest", "box")])
 def test_records_split_over_many_chunks_splat_the_same(monkeypatch, trees, sf, df):
     """Chunking is bookkeeping: 2000 records (some without energy, some invalid) in chunks of
-    128 records and walks of 32 cells splat what one chunk does (box filters, whose walks
+    128 records and 32 walk lanes splat what one chunk does (box filters, whose walks
     cross chunk and leaf borders)."""
     tree = split_tree(extra=(7, 12)) if trees == "spatial" else _mixed_dir_tree()
     rng = np.random.default_rng(9)
@@ -171,7 +171,7 @@ def test_records_split_over_many_chunks_splat_the_same(monkeypatch, trees, sf, d
             jnp.asarray(weight, jnp.float32), jax.random.PRNGKey(0), sf, df)
     whole, rej = splat._record.__wrapped__(tree, *args)
     monkeypatch.setattr(splat, "CHUNK", 128)
-    monkeypatch.setattr(splat, "WALK_CHUNK", 32)
+    monkeypatch.setattr(splat, "WALK_LANES", 32)
     parts, rej_parts = splat._record.__wrapped__(tree, *args)
     assert int(rej) == int(rej_parts) == int(np.sum(weight < 0))
     np.testing.assert_allclose(parts.build_weight, whole.build_weight, rtol=1e-5, atol=1e-6)

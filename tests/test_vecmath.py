@@ -57,3 +57,14 @@ def test_uniform_rows_are_uniform_and_uncorrelated():
         assert abs(np.corrcoef(a, b)[0, 1]) < bound
     other = np.asarray(vecmath.uniform(jax.random.key(4), (1, n)), np.float64)[0]
     assert abs(np.corrcoef(u[0], other)[0, 1]) < bound
+
+
+def test_live_first_is_a_stable_partition_into_two_or_three_parts():
+    rng = np.random.default_rng(2)
+    mask, then = rng.random((2, 1000)) < np.array([[0.3], [0.5]])
+    lane = np.arange(1000)
+    perm = np.asarray(vecmath.live_first(jnp.asarray(mask)))
+    np.testing.assert_array_equal(perm, np.concatenate([lane[mask], lane[~mask]]))
+    perm = np.asarray(vecmath.live_first(jnp.asarray(mask), jnp.asarray(then)))
+    second = then & ~mask
+    np.testing.assert_array_equal(perm, np.concatenate([lane[mask], lane[second], lane[~mask & ~second]]))

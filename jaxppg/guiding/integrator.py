@@ -30,7 +30,7 @@ from ..render.driver import MAX_PATHS_PER_LAUNCH, path_settings, run_stats, samp
 from ..render.path import PathSettings, trace
 from ..render.progress import Progress
 from . import alpha, combine, refine, schedule, sdtree, splat
-from .mixture import Guide
+from .mixture import make_guide
 from .parameters import REFERENCE_NAMES, GuidingParameters
 from .records import training_data
 
@@ -76,8 +76,7 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
                                       vecmath.uniform(k_jitter, (2, spp * num_pixels)))
-    guide = Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), alpha=selection_probabilities(tree, params),
-                  built=built, nee_on=nee_on)
+    guide = make_guide(tree, selection_probabilities(tree, params), built, nee_on)
     return trace(arrays, settings, k_trace, origin, direction, guide, live)
 
 

@@ -18,9 +18,16 @@ class Guide(NamedTuple):
     """What the path tracer needs of the guiding state during one pass (a pytree)."""
     tree: sdtree.SDTree
     leaf_grid: jnp.ndarray  # int32 [4096] `sdtree.leaf_grid` of the tree: where leaf lookups start
+    tables: sdtree.SamplingTables  # `sdtree.sampling_tables` of the tree: where its queries start
     alpha: jnp.ndarray     # [S] BSDF selection probability per spatial node
     built: jnp.ndarray     # [] bool: the sampling trees hold a learned distribution
     nee_on: jnp.ndarray    # [] bool: next-event estimation in this pass (kickstart switches it)
+
+
+def make_guide(tree, alpha, built, nee_on) -> Guide:
+    """The `Guide` of one trace: ``tree`` with what its lookups and draws start from."""
+    return Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), tables=sdtree.sampling_tables(tree),
+                 alpha=alpha, built=built, nee_on=nee_on)
 
 
 class VertexSample(NamedTuple):
@@ -34,30 +41,31 @@ class VertexSample(NamedTuple):
     leaf: jnp.ndarray       # [N] spatial leaf of the vertex
 
 
-def guided_here(guide: Guide, mats, mid):
-    """``bool [N]``: the vertex samples the mixture (smooth BSDF and a built tree)."""
-    return bsdf.is_smooth(mats, mid) & guide.built
+def guided_here(guide: Guide, g):
+    """``bool [N]``: the vertex samples the mixture (smooth BSDF and a built tree); ``g``
+    its `bsdf.gather`-ed materials."""
+    return bsdf.is_smooth(g) & guide.built
 
 
-def mis_pdf(guide: Guide, mats, mid, leaf, wi, wo_local, wo_world):
-    """p_final of given directions (for weighting NEE samples)."""
-    p_bsdf = bsdf.pdf(mats, mid, wi, wo_local)
+def mis_pdf(guide: Guide, g, leaf, p_bsdf, wo_world):
+    """p_final of given world directions (for weighting NEE samples), their BSDF density
+    ``p_bsdf`` given."""
     a = guide.alpha[leaf]
-    mixed = a * p_bsdf + (1 - a) * sdtree.pdf(guide.tree, leaf, wo_world)
-    return jnp.where(guided_here(guide, mats, mid), mixed, p_bsdf)
+    mixed = a * p_bsdf + (1 - a) * sdtree.pdf(guide.tree, leaf, wo_world, guide.tables)
+    return jnp.where(guided_here(guide, g), mixed, p_bsdf)
 
 
-def sample(guide: Guide, mats, mid, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -> VertexSample:
+def sample(guide: Guide, g, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -> VertexSample:
     """Draw the continuation direction at vertices in spatial ``leaf[N]`` with shading
-    ``frame = (s, t, n)``; ``wi`` local."""
-    guided = guided_here(guide, mats, mid)
+    ``frame = (s, t, n)``, ``wi`` local, ``g`` the vertices' `bsdf.gather`-ed materials."""
+    guided = guided_here(guide, g)
     a = guide.alpha[leaf]
-    bs = bsdf.sample(mats, mid, wi, u_lobe, u_dir)
+    bs = bsdf.sample_at(g, wi, u_lobe, u_dir)
     use_guide = guided & (u_select >= a)
     direction, p_guide = sdtree.sample_or_pdf(guide.tree, leaf, u_guide,
-                                              vecmath.to_world(bs.wo, *frame), use_guide)
+                                              vecmath.to_world(bs.wo, *frame), use_guide, guide.tables)
     wo_local = jnp.where(use_guide, vecmath.to_local(direction, *frame), bs.wo)
-    f_cos, p_bsdf = bsdf.eval_pdf(mats, mid, wi, wo_local)
+    f_cos, p_bsdf = bsdf.eval_pdf_at(g, wi, wo_local)
     p_final = a * p_bsdf + (1 - a) * p_guide
     ok = p_final > 0
     weight = jnp.where(ok, f_cos / jnp.where(ok, p_final, 1.0), 0.0)

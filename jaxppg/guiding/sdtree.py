@@ -28,8 +28,8 @@ steradian p / 4π (:mod:`~jaxppg.guiding.directions`). In a built tree an inner 
 is its child's total, so the product telescopes to 4^d s / Σ s_root for the leaf quadrant
 (depth d, sum s) holding (u, v), which :func:`square_pdf` evaluates. A leaf whose sampling tree has no
 energy or no weight is uniform, 1 / 4π. :func:`sample` descends choosing quadrant q with
-probability s_q / Σ s at each level, then places the point uniformly in the leaf quadrant
-reached (PPG-SPEC §1); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
+probability s_q / Σ s at each level (its uniform against two of the node's thresholds,
+`SamplingTables`), then places the point uniformly in the leaf quadrant reached (PPG-SPEC §1); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
 (one per level, two for the placement), so that the descent carries nothing but the node.
 
 Payload. ``payload`` is any pytree of arrays with leading dimension S (by default
@@ -242,28 +242,59 @@ def stream_uniform(seed, k):
     return (vecmath.hash32(seed ^ salt) >> 8).astype(jnp.float32) * (2.0 ** -24)
 
 
-def drawn_quadrant(s, r):
-    """The quadrant drawn with probability s_q / Σ s by the uniform ``r``, for the four sums
-    ``s``: how many of the cumulative sums s_0, s_0 + s_1, s_0 + s_1 + s_2 reach r Σ s (one
-    followed only by empty quadrants counts as never reached, so an empty one is never drawn)."""
-    s0, s1, s2, s3 = s
-    t = r * (s0 + s1 + s2 + s3)
-    never = jnp.float32(np.inf)
-    return ((t >= jnp.where(s1 + s2 + s3 > 0, s0, never)).astype(jnp.int32)
-            + (t >= jnp.where(s2 + s3 > 0, s0 + s1, never))
-            + (t >= jnp.where(s3 > 0, s0 + s1 + s2, never)))
+class SamplingTables(NamedTuple):
+    """What the queries of a built tree start from (`sampling_tables`). Per sampling node n,
+    where a uniform r picks its quadrant q with probability s_q / Σ s in two comparisons: the
+    upper half (q ≥ 2) when r ≥ ``half[n]`` = (s_0 + s_1) / Σ s, then the right one of the half
+    when r ≥ ``side[2 n + upper]`` = s_0 / Σ s or (s_0 + s_1 + s_2) / Σ s; a threshold is 2
+    (never reached) where what lies beyond it is empty, so that an empty quadrant is never
+    drawn (float rounding could leave r ≥ 1 − ε). Per spatial node, ``norm`` = 1 / Σ s of its
+    sampling tree's root, 0 where that tree has no energy or the node no weight (uniform)."""
+    half: jax.Array   # float32 [D]
+    side: jax.Array   # float32 [2 D]
+    norm: jax.Array   # float32 [S]
 
 
-def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=None):
+def _inverse_total(sums):
+    """1 / Σ s of quadrant sums ``[N, 4]`` (0 where they are all 0)."""
+    total = sums[:, 0] + sums[:, 1] + sums[:, 2] + sums[:, 3]
+    return jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
+
+
+def _root_norm(pool, root):
+    """1 / (total energy) of the D-trees at ``root``, 0 for an empty one."""
+    return _inverse_total(pool.sums[root])
+
+
+def _quadrant_splits(pool):
+    """The ``(half, side)`` thresholds of `SamplingTables` (element-wise over the capacity)."""
+    s0, s1, s2, s3 = (pool.sums[:, k] for k in range(4))
+    inv = _inverse_total(pool.sums)
+    never = jnp.float32(2.0)
+    low = jnp.where(s1 > 0, s0 * inv, never)
+    high = jnp.where(s3 > 0, (s0 + s1 + s2) * inv, never)
+    return jnp.where(s2 + s3 > 0, (s0 + s1) * inv, never), jnp.stack([low, high], axis=1).reshape(-1)
+
+
+@jax.jit
+def sampling_tables(tree) -> SamplingTables:
+    """The `SamplingTables` of a built tree (valid until its next build)."""
+    half, side = _quadrant_splits(tree.sampling)
+    norm = jnp.where(tree.samp_weight > 0, _root_norm(tree.sampling, tree.samp_root), 0.0)
+    return SamplingTables(half=half, side=side, norm=norm)
+
+
+def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=None, tables=None):
     """Flat index ``4 n + q`` of the quadrant ending a descent from the D-trees at ``root [N]``.
 
     A lane follows the point with integer coordinates ``cells [2, N]`` (`_cells`): the
     quadrant at level i is binary digit i + 1 of u and of v. Where ``drawing [N]`` holds it
-    draws instead: at level i the quadrant of the node's sums s picked by `drawn_quadrant`
-    with ``stream_uniform(seed, i)`` (probability s_q / Σ s). It stops in a leaf quadrant, or
+    draws instead: at level i the quadrant picked by ``stream_uniform(seed, i)`` with the
+    node's thresholds in ``tables`` (`SamplingTables`; probability s_q / Σ s). It stops in a leaf quadrant, or
     with ``depth_limit`` (scalar or ``[N]``) in the quadrant of the deepest node at most that
     deep. A while loop over depth whose only state is one int32 per lane: the node while
-    descending (>= 0), −1 − (4 n + q) once done, so each level is one kernel."""
+    descending (>= 0), −1 − (4 n + q) once done, so each level is one kernel (a drawing level
+    gathers two thresholds and the child)."""
     bits = MAX_DIR_DEPTH
     child = pool.child.reshape(-1)
 
@@ -273,8 +304,9 @@ def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=Non
         shift = (bits - 1 - i).astype(jnp.uint32)
         q = (((cells[0] >> shift) & 1) + 2 * ((cells[1] >> shift) & 1)).astype(jnp.int32)
         if drawing is not None:
-            row = pool.sums[node]
-            drawn = drawn_quadrant([row[:, k] for k in range(4)], stream_uniform(seed, i))
+            r = stream_uniform(seed, i)
+            upper = (r >= tables.half[node]).astype(jnp.int32)
+            drawn = 2 * upper + (r >= tables.side[2 * node + upper]).astype(jnp.int32)
             q = jnp.where(drawing, drawn, q)
         slot = 4 * node + q
         ch = child[slot]
@@ -292,14 +324,11 @@ def leaf_quadrant(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
     return descend(pool, root, _cells(uv), depth_limit)
 
 
-def _square_density(pool, root, slot):
-    """``(p, has_energy)``: the density on the square in leaf quadrant ``slot`` of the built
-    D-trees at ``root``. An inner quadrant's sum is its child node's total, so the product
-    over the levels telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root (depth d, sum s)."""
-    r = pool.sums[root]
-    total = r[:, 0] + r[:, 1] + r[:, 2] + r[:, 3]
-    share = pool.sums.reshape(-1)[slot] / jnp.where(total > 0, total, 1.0)
-    return jnp.where(total > 0, share * vecmath.pow2(2 * pool.depth[slot >> 2]), 0.0), total > 0
+def _square_density(pool, slot, norm):
+    """The density on the square in leaf quadrant ``slot`` of a built D-tree whose root's
+    inverse total is ``norm``. An inner quadrant's sum is its child node's total, so the
+    product over the levels telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root (depth d, sum s)."""
+    return pool.sums.reshape(-1)[slot] * norm * vecmath.pow2(2 * pool.depth[slot >> 2])
 
 
 def _place(pool, slot, seed):
@@ -314,37 +343,42 @@ def _place(pool, slot, seed):
 
 def square_pdf(pool, root, uv):
     """Density on the unit square of the (built) D-trees at ``root [N]`` at ``uv [2, N]``."""
-    return _square_density(pool, root, leaf_quadrant(pool, root, uv))[0]
+    return _square_density(pool, leaf_quadrant(pool, root, uv), _root_norm(pool, root))
 
 
 def square_sample(pool, root, u):
     """A point drawn from the (built) D-trees at ``root`` with the lane seeds of ``u [2, N]``:
     ``(uv [2, N], p_square [N])``."""
     seed = lane_seed(u)
+    half, side = _quadrant_splits(pool)
     slot = descend(pool, root, jnp.zeros(u.shape, jnp.uint32), seed=seed,
-                   drawing=jnp.ones(root.shape, bool))
-    return _place(pool, slot, seed), _square_density(pool, root, slot)[0]
+                   drawing=jnp.ones(root.shape, bool), tables=SamplingTables(half, side, None))
+    return _place(pool, slot, seed), _square_density(pool, slot, _root_norm(pool, root))
 
 
-def _leaf_trees(tree, leaf):
-    """The leaves' sampling roots and whether they hold statistical weight."""
-    return tree.samp_root[leaf], tree.samp_weight[leaf] > 0
+def _leaf_trees(tree, tables, leaf):
+    """The leaves' sampling roots and their `SamplingTables` norms."""
+    return tree.samp_root[leaf], tables.norm[leaf]
 
 
 @jax.jit
-def pdf(tree, leaf, w):
+def pdf(tree, leaf, w, tables=None):
     """Solid-angle density ``[N]`` of the leaves' sampling D-trees at unit directions ``w [3, N]``
-    (uniform, 1 / 4π, where a leaf's tree has no energy or no weight)."""
-    root, weighted = vecmath.once(_leaf_trees, tree, leaf)
+    (uniform, 1 / 4π, where a leaf's tree has no energy or no weight). ``tables``: the tree's
+    `sampling_tables`, computed here when not given (a caller that queries many batches of
+    one tree passes them)."""
+    tables = sampling_tables(tree) if tables is None else tables
+    root, norm = vecmath.once(_leaf_trees, tree, tables, leaf)
     uv = vecmath.once(to_square, w)
-    p, has_energy = _square_density(tree.sampling, root, leaf_quadrant(tree.sampling, root, uv))
-    return jnp.where(has_energy & weighted, p, 1.0) * INV_FOUR_PI
+    p = _square_density(tree.sampling, leaf_quadrant(tree.sampling, root, uv), norm)
+    return jnp.where(norm > 0, p, 1.0) * INV_FOUR_PI
 
 
 @jax.jit
-def sample_or_pdf(tree, leaf, u, w, sampling):
+def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
     """Per lane, a direction drawn with ``u [2, N]`` (where ``sampling``) or the given ``w [3, N]``,
-    and the leaf's solid-angle density of it: ``(w [3, N], pdf [N])``, in one descent.
+    and the leaf's solid-angle density of it: ``(w [3, N], pdf [N])``, in one descent
+    (``tables`` as for `pdf`).
 
     Drawing follows the module docstring's rule with independent uniforms per level, from a
     counter-based hash seeded by the bits of ``u`` (`lane_seed`, `stream_uniform`): the
@@ -352,16 +386,17 @@ def sample_or_pdf(tree, leaf, u, w, sampling):
     only the node. A leaf without a learned distribution maps ``u`` itself (uniform)."""
     u = jnp.clip(u, 0.0, ONE_MINUS)
     pool = tree.sampling
-    root, weighted = vecmath.once(_leaf_trees, tree, leaf)
+    tables = sampling_tables(tree) if tables is None else tables
+    root, norm = vecmath.once(_leaf_trees, tree, tables, leaf)
     given = vecmath.once(to_square, w)
     seed = vecmath.once(lane_seed, u)
-    slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling)
+    slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling, tables=tables)
 
     def finish(slot):
-        p, has_energy = _square_density(pool, root, slot)
-        built = has_energy & weighted
+        built = norm > 0
         drawn = jnp.where(built[None, :], _place(pool, slot, seed), u)
-        return jnp.where(sampling, drawn, given), jnp.where(built, p, 1.0) * INV_FOUR_PI
+        p = jnp.where(built, _square_density(pool, slot, norm), 1.0) * INV_FOUR_PI
+        return jnp.where(sampling, drawn, given), p
 
     uv, p = vecmath.once(finish, slot)
     return jnp.where(sampling, from_square(uv), w), p

@@ -24,7 +24,8 @@ quadrant at ω, so it overlaps at most a 2 x 2 block of cells of that side; one 
 cell (bounded by the depth) ends in a leaf quadrant at least as large as the cell, which
 takes its overlap at once, or in the cell itself refined further. Only those, partly
 covered, are walked: depth first and stacklessly (child pointers down, parent pointers up),
-a ``lax.while_loop`` over the packed walk lanes. A walk step enters a node (splatting at
+a ``lax.while_loop`` over ``WALK_LANES`` lanes fed from the packed queue of such cells (a lane
+whose walk ends takes its next cell). A walk step enters a node (splatting at
 once into all its overlapped leaf quadrants) or leaves it; a quadrant that the footprint
 covers wholly gets its energy as one sum, which holds for the quadrant's whole subtree
 (spread uniformly over it: `refine.push_down`, before the build), so the walk enters only
@@ -34,10 +35,10 @@ node (splatting into it if it is an overlapped leaf) or climbs one level, and a 
 reaches a leaf runs the directional filter for the whole batch (masked), so ``box``/``box``
 costs about the product. Each loop runs for the largest step count of its lanes, each step
 O(lanes) work; a footprint overlaps at most the nodes of its tree, so the walks always end.
-Weight is recorded for every record in one pass; energy only for the records that carry some,
-packed first and walked ``CHUNK`` at a time (the chunks without any are skipped), so records
-of paths that found no light cost one leaf lookup (none when the caller passes the leaves), and a
-long walk holds up only its chunk.
+The valid records are packed once, those carrying energy first, and splatted ``CHUNK`` at a
+time, weight and energy together; a chunk (or a spatial walk step) without energy skips the
+directional filter, so records of paths that found no light cost a leaf lookup (none when
+the caller passes the leaves) and a weight scatter, and a long walk holds up only its chunk.
 
 Records with a non-finite position, direction, value, weight or energy, a negative value or a
 negative weight change nothing and are counted as rejected. A weight of exactly 0 marks an
@@ -57,7 +58,7 @@ from .sdtree import MAX_DIR_DEPTH, leaf_grid, leaf_of, leaf_quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
 CHUNK = 1 << 16   # records per chunk of an energy splat
-WALK_CHUNK = 1 << 12  # cells per chunk of directional box-filter walks
+WALK_LANES = 1 << 12  # directional box-filter walks run at once
 # lower-corner offsets of the four quadrants (u bit, v bit), in units of the quadrant side
 _QUADRANT_BITS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
 
@@ -108,21 +109,35 @@ def _dir_cells(pool, root, f, depth):
     return area, node.reshape(4, -1), q.reshape(4, -1), ch.reshape(4, -1)
 
 
-def _dir_walk(pool, start, f, s, energy, active):
-    """Splat the part of the footprint ``[f, f + s]²`` inside the subtree of node ``start``
-    (a cell of side ``s``; ``f`` in v taken within 1/2 of the cell, so that no wrap is left): a
-    stackless depth-first walk that enters only the nodes the footprint partly overlaps, one
-    step per node entered or left. Entering a node splats into all its overlapped leaf
-    quadrants and all its wholly covered inner quadrants at once (the latter hold it for their
-    subtree, see `refine.push_down`); then the walk descends into the first partly overlapped
-    child node at a slot >= `slot`, or leaves the node (to the parent, resuming after this
-    node's slot). A lane's whole state is one int32, 16 node + 2 slot + entered (−1: done),
-    the node's square coming from the pool's corners and depths."""
-    inv_area = 1.0 / (s * s)
+def _dir_walk(pool, sums, queue, count, f, s, energy):
+    """Splat the parts of footprints that fall into cells refined below their level: for each
+    of the first ``count`` cells of ``queue = (start [Q], record [Q])``, the part of the
+    record's footprint ``[f, f + s]²`` inside the subtree of node ``start`` (a cell of side
+    ``s``). Each is a stackless depth-first walk that enters only the nodes the footprint
+    partly overlaps, one step per node entered or left. Entering a node splats into all its
+    overlapped leaf quadrants and all its wholly covered inner quadrants at once (the latter
+    hold it for their subtree, see `refine.push_down`); then the walk descends into the first
+    partly overlapped child node at a slot >= `slot`, or leaves the node (to the parent,
+    resuming after this node's slot).
 
-    def quadrants(code):
+    ``WALK_LANES`` = W walks run at once: lane l walks cells l, l + W, l + 2 W, …, taking the
+    next in the step after its walk ends, so the loop runs about (its cells) / W steps plus
+    a long walk's (most walks end on entering the cell's node). A lane's state is its cell in
+    the queue and one int32, 16 node + 2 slot + entered (−1: free), the node's square coming
+    from the pool's corners and depths."""
+    start_q, record_q = queue
+    lanes = min(WALK_LANES, start_q.shape[0])
+
+    def footprint(cell):
+        """Per lane: the walk's start node, the corner of its footprint (v taken within 1/2
+        of the cell: the copy of v's wrap there, so that no wrap is left), side and energy."""
+        cell = jnp.minimum(cell, start_q.shape[0] - 1)
+        start, rec = start_q[cell], record_q[cell]
+        fv = f[1, rec]
+        return start, jnp.stack([f[0, rec], fv + jnp.round(pool.corner[1, start] - fv)]), s[rec], energy[rec]
+
+    def quadrants(node, f, s):
         """Per quadrant of the lane's node (``[4, N]`` each): overlap, child, wholly covered."""
-        node = jnp.maximum(code, 0) >> 4
         lo = vecmath.take(pool.corner, node)
         h = vecmath.pow2(-pool.depth[node])                        # quadrant side
         ov_u = [_overlap(f[0], f[0] + s, lo[0] + i * h, lo[0] + (i + 1) * h) for i in (0, 1)]
@@ -132,21 +147,28 @@ def _dir_walk(pool, start, f, s, energy, active):
         return ov, pool.child[node].T, covered
 
     def body(st):
-        sums, code = st
+        sums, code, cell = st
+        take = (code < 0) & (cell + lanes < count)
+        cell = jnp.where(take, cell + lanes, cell)
+        start, f_lane, s_lane, e_lane = vecmath.once(footprint, cell)
+        code = jnp.where(take, 16 * start, code)
         done = code < 0
         node, slot, entered = jnp.maximum(code, 0) >> 4, (code >> 1) & 7, (code & 1) == 1
-        ov, ch, covered = quadrants(code)
+        ov, ch, covered = quadrants(node, f_lane, s_lane)
         emit = (~done & ~entered)[None, :] & (ov > 0) & ((ch < 0) | covered)
-        sums = _add_quadrant(sums, node[None, :], jnp.arange(4)[:, None], energy * ov * inv_area, emit)
+        sums = _add_quadrant(sums, node[None, :], jnp.arange(4)[:, None],
+                             e_lane * ov / (s_lane * s_lane), emit)
         cand = (ov > 0) & (ch >= 0) & ~covered & (jnp.arange(4)[:, None] >= slot[None, :])
         has = jnp.any(cand, axis=0) & ~done
         nxt = jnp.take_along_axis(ch, jnp.argmax(cand, axis=0)[None, :], axis=0)[0]
         up = pool.up[node]
         rise = ~done & ~has & (node != start)
-        return sums, jnp.where(has, 16 * nxt, jnp.where(rise, 16 * (up >> 2) + 2 * ((up & 3) + 1) + 1, -1))
+        code = jnp.where(has, 16 * nxt, jnp.where(rise, 16 * (up >> 2) + 2 * ((up & 3) + 1) + 1, -1))
+        return sums, code, cell
 
-    init = (pool.sums, jnp.where(active, 16 * start, -1))
-    return pool._replace(sums=jax.lax.while_loop(lambda st: jnp.any(st[1] >= 0), body, init)[0])
+    busy = lambda st: jnp.any(st[1] >= 0) | jnp.any(st[2] + lanes < count)
+    init = (sums, jnp.full(lanes, -1, jnp.int32), jnp.arange(lanes, dtype=jnp.int32) - lanes)
+    return jax.lax.while_loop(busy, body, init)[0]
 
 
 def _dir_box(pool, root, uv, energy, active):
@@ -154,8 +176,8 @@ def _dir_box(pool, root, uv, energy, active):
     ``uv``, so it overlaps at most a 2 x 2 block of cells of side s. One bounded descent per
     cell finds the quadrant holding it: a leaf quadrant (or the cell, wholly covered) gets
     the overlap at once; only a cell refined below its level and partly covered needs a walk
-    of its subtree (`_dir_walk`). These are packed and walked ``WALK_CHUNK`` at a time, so a
-    walk's length is set by how much finer the neighbouring cells are, not by the depth."""
+    of its subtree (`_dir_walk`). These are packed and walked, so a walk's length is set by
+    how much finer the neighbouring cells are, not by the depth."""
     _, _, depth = _dir_leaf(pool, root, uv)
     s = _side(depth)
     f = _dir_footprint(uv, s)
@@ -166,16 +188,8 @@ def _dir_box(pool, root, uv, energy, active):
                          active & (area > 0) & ((ch < 0) | covered))
     walk = (active & (area > 0) & (ch >= 0) & ~covered).reshape(-1)    # [4N] cell lanes
     record = jnp.arange(walk.shape[0], dtype=jnp.int32) % root.shape[0]
-    size = min(WALK_CHUNK, walk.shape[0])
-    (start, record), count = _pack(walk, (ch.reshape(-1), record), size)
-
-    def chunk(c, live, pool):
-        rec, cell = _lanes(record, c, size), _lanes(start, c, size)
-        fu, fv = f[0, rec], f[1, rec]
-        fv = fv + jnp.round(pool.corner[1, cell] - fv)          # the copy of v's wrap at the cell
-        return _dir_walk(pool, cell, jnp.stack([fu, fv]), s[rec], energy[rec], live)
-
-    return _over_chunks(count, size, chunk, pool._replace(sums=sums))
+    queue, count = _pack(walk, (ch.reshape(-1), record), 1)
+    return pool._replace(sums=_dir_walk(pool, sums, queue, count, f, s, energy))
 
 
 def _dir_record(pool, root, uv, energy, active, directional_filter, key):
@@ -193,16 +207,16 @@ def _dir_record(pool, root, uv, energy, active, directional_filter, key):
 
 
 def _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key):
-    """Add ``weight`` to spatial ``leaf`` (unless None) and splat ``energy`` into its building
-    D-tree (unless ``directional_filter`` is None)."""
-    if weight is not None:
-        s_cap = tree.s_child.shape[0]
-        tree = tree._replace(build_weight=tree.build_weight.at[jnp.where(active, leaf, s_cap)].add(
-            jnp.where(active, weight, 0.0), mode="drop"))
-    if directional_filter is None:
-        return tree
-    return tree._replace(building=_dir_record(tree.building, tree.build_root[leaf], uv, energy,
-                                              active, directional_filter, key))
+    """Where ``active``: add ``weight`` to spatial ``leaf`` and, where ``energy`` is positive,
+    splat it into the leaf's building D-tree."""
+    s_cap = tree.s_child.shape[0]
+    tree = tree._replace(build_weight=tree.build_weight.at[jnp.where(active, leaf, s_cap)].add(
+        jnp.where(active, weight, 0.0), mode="drop"))
+    carries = active & (energy > 0)
+    building = jax.lax.cond(jnp.any(carries), lambda pool: _dir_record(
+        pool, tree.build_root[leaf], uv, energy, carries, directional_filter, key), lambda pool: pool,
+        tree.building)
+    return tree._replace(building=building)
 
 
 def _leaf_extent(tree, leaf):
@@ -255,8 +269,8 @@ def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, 
         descend = visit & (ov > 0) & (ch >= 0)
         emit = visit & (ov > 0) & (ch < 0)
         frac = ov * inv_vol
-        t = _leaf_record(t, node, uv, energy * frac, None if weight is None else weight * frac,
-                         emit, directional_filter, jax.random.fold_in(key, it))
+        t = _leaf_record(t, node, uv, energy * frac, weight * frac, emit, directional_filter,
+                         jax.random.fold_in(key, it))
         # after visiting `node` without descending (or on climbing into it): its sibling, or up
         leave = (visit & ~descend) | (~done & climb)
         at_start = node == start
@@ -282,11 +296,13 @@ def _spatial_record(tree, p, leaf, uv, energy, weight, active, spatial_filter, d
     return _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key)
 
 
-def _pack(mask, arrays, size):
-    """The lanes where ``mask`` holds first (a stable partition) in every array ``[..., M]``,
-    padded with zeros to a multiple of ``size`` lanes, and their number."""
+def _pack(mask, arrays, size, then=None):
+    """The lanes where ``mask`` holds first (then those where ``then`` holds: a stable
+    partition, `vecmath.live_first`) in every array ``[..., M]``, padded with zeros to a
+    multiple of ``size`` lanes, and the number of lanes packed (where either holds)."""
     n = mask.shape[0]
-    perm = vecmath.live_first(mask)
+    perm = vecmath.live_first(mask, then)
+    mask = mask if then is None else mask | then
     pad = lambda a: jnp.pad(vecmath.take(a, perm), [(0, 0)] * (a.ndim - 1) + [(0, (-n) % size)])
     return [pad(a) for a in arrays], jnp.sum(mask, dtype=jnp.int32)
 
@@ -302,41 +318,25 @@ def _lanes(a, c, size):
     return jax.lax.dynamic_slice_in_dim(a, c * size, size, axis=-1)
 
 
-def _record_energy(tree, p, leaf, uv, energy, carries, spatial_filter, directional_filter, key):
-    """Splat the energy of the records where ``carries`` holds, CHUNK at a time: they are
-    packed first and only the chunks holding them are walked, so the records without energy
-    (most of them when light is hard to find) cost nothing, and each chunk's box-filter walk
-    runs only as long as its own longest one."""
-    size = min(CHUNK, carries.shape[0])
-    (p, leaf, uv, energy), live = _pack(carries, (p, leaf, uv, energy), size)
-
-    def chunk(c, active, tree):
-        return _spatial_record(tree, _lanes(p, c, size), _lanes(leaf, c, size), _lanes(uv, c, size),
-                               _lanes(energy, c, size), None, active, spatial_filter, directional_filter,
-                               jax.random.fold_in(key, c))
-
-    return _over_chunks(live, size, chunk, tree)
-
-
 @partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
 def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, leaf=None):
-    """The valid records are packed first and handled CHUNK at a time (lanes of vertices that
-    do not exist cost nothing): weight (and the stochastic filter's jitter), then energy. A
-    record's leaf, given or looked up, is looked up again only after a jitter, and is kept for
-    the energy pass."""
+    """The valid records are packed first and splatted CHUNK at a time (lanes of vertices
+    that do not exist cost nothing): a record's leaf, given or looked up, is looked up again
+    only after a jitter; then its weight and energy are recorded."""
     energy = value * weight
     finite = (jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(w), axis=0)
               & jnp.isfinite(value) & jnp.isfinite(weight) & jnp.isfinite(energy))
     valid = finite & (weight > 0) & (value >= 0)
     rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
     size = min(CHUNK, valid.shape[0])
-    packed, live = _pack(valid, (x, w, energy, weight) + (() if leaf is None else (leaf,)), size)
+    # energy first: the chunks past them hold only weight and skip the directional filter
+    packed, live = _pack(valid & (energy > 0), (x, w, energy, weight) + (() if leaf is None else (leaf,)),
+                         size, then=valid)
     (x, w, energy, weight), leaf = packed[:4], (packed[4] if leaf is not None else None)
     k_s, k_d = jax.random.split(key)
     grid = leaf_grid(tree)                  # recording changes no spatial node
 
-    def weights(c, active, carry):
-        tree, p_all, leaf_all, uv_all = carry
+    def chunk(c, active, tree):
         p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
         uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
         here = leaf_of(tree, p, grid) if leaf is None else _lanes(leaf, c, size)
@@ -344,17 +344,10 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
             # once: XLA would recompute the jitter inside each consumer (lookup, output)
             p = vecmath.once(_jittered, tree, p, here, jax.random.fold_in(k_s, c))
             here = leaf_of(tree, p, grid)
-        tree = _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),
-                               active, spatial_filter, None, k_d)
-        put = lambda all_, a: jax.lax.dynamic_update_slice_in_dim(all_, a, c * size, axis=-1)
-        return tree, put(p_all, p), put(leaf_all, here), put(uv_all, uv)
+        return _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),
+                               active, spatial_filter, directional_filter, jax.random.fold_in(k_d, c))
 
-    m = energy.shape[0]
-    tree, p, leaf, uv = _over_chunks(live, size, weights, (tree, jnp.zeros((3, m)), jnp.zeros(m, jnp.int32),
-                                                           jnp.zeros((2, m))))
-    tree = _record_energy(tree, p, leaf, uv, energy, (jnp.arange(m) < live) & (energy > 0),
-                          spatial_filter, directional_filter, k_d)
-    return tree, rejected
+    return _over_chunks(live, size, chunk, tree), rejected
 
 
 def record(tree, x, w, value, weight, key, spatial_filter="nearest", directional_filter="nearest",

@@ -336,16 +336,6 @@ def _eval_scalars(g, wi, wo):
     return value, density, reflect, dot_i
 
 
-def evaluate(mats, mid, wi, wo):
-    """f(wi, wo) |cos θo| ``[3, N]`` (0 for delta lobes); see :func:`eval_pdf`."""
-    return eval_pdf(mats, mid, wi, wo)[0]
-
-
-def pdf(mats, mid, wi, wo):
-    """Solid-angle density ``[N]`` of :func:`sample`'s non-delta directions (:func:`eval_pdf`)."""
-    return eval_pdf(mats, mid, wi, wo)[1]
-
-
 def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
     """Importance-sample ``wo`` for ``wi``: ``u_lobe`` ``[N]`` picks the lobe, ``u_dir`` ``[2, N]``.
 
@@ -425,7 +415,8 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
             dot_i, eta_ti)
 
 
-def is_smooth(mats, mid):
-    """``bool [N]``: the material has a non-delta lobe (diffuse or GGX), so guiding applies."""
-    kind = gather(mats, mid).kind
+def is_smooth(g):
+    """``bool [N]``: the `gather`-ed material has a non-delta lobe (diffuse or GGX), so
+    guiding applies."""
+    kind = g.kind
     return (kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)

@@ -144,17 +144,15 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
     active = state.alive & s.valid & depth_ok
     frame, wi, mid = vecmath.once(_local_frame, tris, s, d)
-    g = bsdf.gather(mats, mid) if guide is None else None
+    g = bsdf.gather(mats, mid)
     leaf = None if guide is None else mixture.sdtree.leaf_index(guide.tree, s.p, guide.leaf_grid)[0]
 
     if settings.nee:
         em = vecmath.once(lights.sample_emitter, lt, tris, s.p, u[0], u[1:3])
         wo = vecmath.once(vecmath.to_local, em.direction, *frame)
-        if guide is None:
-            f, p_dir = bsdf.eval_pdf_at(g, wi, wo)
-        else:
-            f = bsdf.evaluate(mats, mid, wi, wo)
-            p_dir = mixture.mis_pdf(guide, mats, mid, leaf, wi, wo, em.direction)
+        f, p_dir = bsdf.eval_pdf_at(g, wi, wo)
+        if guide is not None:
+            p_dir = mixture.mis_pdf(guide, g, leaf, p_dir, em.direction)
         usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
         shadow_origin = spawn(s.p, s.ng, em.direction)
         tmax = jnp.where(usable, em.distance * (1.0 - SHADOW_EPSILON), 0.0)
@@ -170,7 +168,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     if guide is None:
         vs = vecmath.once(_bsdf_sample, g, frame, wi, u[3:6])
     else:
-        vs = vecmath.once(lambda *a: mixture.sample(guide, *a), mats, mid, leaf, frame, wi,
+        vs = vecmath.once(lambda *a: mixture.sample(guide, *a), g, leaf, frame, wi,
                           u[6], u[3], u[4:6], u[7:9])
     throughput = state.throughput * vs.weight
     tally = state.tally._replace(rays=rays)
