@@ -57,7 +57,7 @@ from .directions import ONE_MINUS, to_square
 from .sdtree import MAX_DIR_DEPTH, leaf_grid, leaf_of, leaf_quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
-CHUNK = 1 << 16   # records per chunk of an energy splat
+CHUNK = 1 << 16   # records per chunk of a splat
 WALK_LANES = 1 << 12  # directional box-filter walks run at once
 # lower-corner offsets of the four quadrants (u bit, v bit), in units of the quadrant side
 _QUADRANT_BITS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
