@@ -284,13 +284,13 @@ def sampling_tables(tree) -> SamplingTables:
     return SamplingTables(half=half, side=side, norm=norm)
 
 
-def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=None, tables=None):
+def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=None, thresholds=None):
     """Flat index ``4 n + q`` of the quadrant ending a descent from the D-trees at ``root [N]``.
 
     A lane follows the point with integer coordinates ``cells [2, N]`` (`_cells`): the
     quadrant at level i is binary digit i + 1 of u and of v. Where ``drawing [N]`` holds it
     draws instead: at level i the quadrant picked by ``stream_uniform(seed, i)`` with the
-    node's thresholds in ``tables`` (`SamplingTables`; probability s_q / Σ s). It stops in a leaf quadrant, or
+    node's ``thresholds = (half, side)`` (`SamplingTables`; probability s_q / Σ s). It stops in a leaf quadrant, or
     with ``depth_limit`` (scalar or ``[N]``) in the quadrant of the deepest node at most that
     deep. A while loop over depth whose only state is one int32 per lane: the node while
     descending (>= 0), −1 − (4 n + q) once done, so each level is one kernel (a drawing level
@@ -305,8 +305,9 @@ def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=Non
         q = (((cells[0] >> shift) & 1) + 2 * ((cells[1] >> shift) & 1)).astype(jnp.int32)
         if drawing is not None:
             r = stream_uniform(seed, i)
-            upper = (r >= tables.half[node]).astype(jnp.int32)
-            drawn = 2 * upper + (r >= tables.side[2 * node + upper]).astype(jnp.int32)
+            half, side = thresholds
+            upper = (r >= half[node]).astype(jnp.int32)
+            drawn = 2 * upper + (r >= side[2 * node + upper]).astype(jnp.int32)
             q = jnp.where(drawing, drawn, q)
         slot = 4 * node + q
         ch = child[slot]
@@ -350,9 +351,8 @@ def square_sample(pool, root, u):
     """A point drawn from the (built) D-trees at ``root`` with the lane seeds of ``u [2, N]``:
     ``(uv [2, N], p_square [N])``."""
     seed = lane_seed(u)
-    half, side = _quadrant_splits(pool)
     slot = descend(pool, root, jnp.zeros(u.shape, jnp.uint32), seed=seed,
-                   drawing=jnp.ones(root.shape, bool), tables=SamplingTables(half, side, None))
+                   drawing=jnp.ones(root.shape, bool), thresholds=_quadrant_splits(pool))
     return _place(pool, slot, seed), _square_density(pool, slot, _root_norm(pool, root))
 
 
@@ -390,7 +390,8 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
     root, norm = vecmath.once(_leaf_trees, tree, tables, leaf)
     given = vecmath.once(to_square, w)
     seed = vecmath.once(lane_seed, u)
-    slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling, tables=tables)
+    slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling,
+                   thresholds=(tables.half, tables.side))
 
     def finish(slot):
         built = norm > 0
