@@ -207,7 +207,7 @@ def leaf_of(tree, p, grid=None):
     """Leaf index ``[N]`` containing cube-unit points ``p [3, N]``: a while loop over depth,
     from the root, or with ``grid`` (`leaf_grid` of this tree) from the point's grid cell, so
     only lanes in leaves deeper than `GRID_DEPTH` descend."""
-    cells = _spatial_cells(p)
+    cells = vecmath.once(_spatial_cells, p)
     if grid is None:
         return _spatial_descent(tree, cells, jnp.zeros(p.shape[1], jnp.int32), 0)
     top = (cells >> _GRID_SHIFT).astype(jnp.int32)
@@ -304,7 +304,7 @@ def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=Non
         shift = (bits - 1 - i).astype(jnp.uint32)
         q = (((cells[0] >> shift) & 1) + 2 * ((cells[1] >> shift) & 1)).astype(jnp.int32)
         if drawing is not None:
-            r = stream_uniform(seed, i)
+            r = vecmath.once(stream_uniform, seed, i)    # vectorised, apart from the gathers
             half, side = thresholds
             upper = (r >= half[node]).astype(jnp.int32)
             drawn = 2 * upper + (r >= side[2 * node + upper]).astype(jnp.int32)
@@ -335,9 +335,15 @@ def _square_density(pool, slot, norm):
 def _place(pool, slot, seed):
     """A point uniform in leaf quadrant ``slot`` (its lower corner from the node's ``corner``),
     by the stream uniforms that follow the levels'."""
-    node, q = slot >> 2, slot & 3
-    side = vecmath.pow2(-pool.depth[node])
-    lo = vecmath.take(pool.corner, node) + jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * side
+    node = slot >> 2
+    return _place_at(slot, pool.depth[node], vecmath.take(pool.corner, node), seed)
+
+
+def _place_at(slot, depth, corner, seed):
+    """`_place` in leaf quadrant ``slot`` of a node at ``depth`` with lower corner ``corner``."""
+    q = slot & 3
+    side = vecmath.pow2(-depth)
+    lo = corner + jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * side
     r = jnp.stack([stream_uniform(seed, MAX_DIR_DEPTH + k) for k in range(2)])
     return jnp.minimum(lo + side * r, jnp.nextafter(lo + side, 0.0))
 
@@ -393,14 +399,17 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
     slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling,
                    thresholds=(tables.half, tables.side))
 
-    def finish(slot):
-        built = norm > 0
-        drawn = jnp.where(built[None, :], _place(pool, slot, seed), u)
-        p = jnp.where(built, _square_density(pool, slot, norm), 1.0) * INV_FOUR_PI
-        return jnp.where(sampling, drawn, given), p
+    def gathered(slot):   # apart from the arithmetic below, which then runs vectorised
+        node = slot >> 2
+        return pool.sums.reshape(-1)[slot], pool.depth[node], vecmath.take(pool.corner, node)
 
-    uv, p = vecmath.once(finish, slot)
-    return jnp.where(sampling, from_square(uv), w), p
+    def finish(slot, s, depth, corner):
+        built = norm > 0
+        drawn = jnp.where(built[None, :], _place_at(slot, depth, corner, seed), u)
+        p = jnp.where(built, s * norm * vecmath.pow2(2 * depth), 1.0) * INV_FOUR_PI
+        return jnp.where(sampling, from_square(jnp.where(sampling, drawn, given)), w), p
+
+    return vecmath.once(finish, slot, *vecmath.once(gathered, slot))
 
 
 @jax.jit

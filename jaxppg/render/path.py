@@ -29,7 +29,7 @@ from .geometry import spawn, surface_at
 # (survival ≤ 0.99 per bounce: 0.99^4096 ≈ 1e-18).
 UNBOUNDED_DEPTH = 4096
 SHADOW_EPSILON = 1e-4
-CHUNK = 1 << 15   # lanes per traced chunk of a compacted batch
+CHUNK = 1 << 14   # lanes per traced chunk of a compacted batch (its arrays stay in cache)
 
 
 class PathSettings(NamedTuple):
@@ -89,6 +89,18 @@ def _emission(lt, tris, s, d):
     return jnp.where(s.valid, lights.hit_emission(lt, tris, s, d), lt.env_radiance[:, None])
 
 
+def _found(seen, throughput, w_emit, emitted):
+    """β · w_MIS · L_e of the emission found along the sampled direction, where ``seen``."""
+    return jnp.where(seen, throughput * w_emit * emitted, 0.0)
+
+
+def _direct(visible, throughput, f, radiance, light_pdf, bsdf_pdf):
+    """β · f · L_e · w_MIS / p_light of a light sample (power heuristic against the
+    direction's sampling density ``bsdf_pdf``), where ``visible``."""
+    inv_pdf = jnp.where(light_pdf > 0, 1.0 / jnp.where(light_pdf > 0, light_pdf, 1.0), 0.0)
+    return jnp.where(visible, throughput * f * radiance * (power_heuristic(light_pdf, bsdf_pdf) * inv_pdf), 0.0)
+
+
 def _local_frame(tris, s, d):
     """The shading frame ``(s, t, n)`` at surface ``s``, ``wi = -d`` in it, the material id."""
     frame = (*vecmath.orthonormal_basis(s.ns), s.ns)
@@ -138,7 +150,10 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
                               lights.env_emitter_pdf(lt))
         mis_weighted = ~state.prev_delta & nee_on
         w_emit = jnp.where(mis_weighted, power_heuristic(state.prev_pdf, light_pdf), 1.0)
-    found = jnp.where(state.alive & show, state.throughput * w_emit * emitted, 0.0)
+    # with vertex records, what a bounce finds feeds both the radiance and the records'
+    # credit: computed once (else XLA recomputes it inside the credit's scatter operand)
+    shared = vecmath.once if keep else (lambda fn, *a: fn(*a))
+    found = shared(_found, state.alive & show, state.throughput, w_emit, emitted)
     radiance = state.radiance + found
 
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
@@ -158,9 +173,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         tmax = jnp.where(usable, em.distance * (1.0 - SHADOW_EPSILON), 0.0)
         visible = usable & ~accel.occluded(scene.accel, shadow_origin, em.direction, tmax)
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
-        inv_pdf = jnp.where(em.pdf > 0, 1.0 / jnp.where(em.pdf > 0, em.pdf, 1.0), 0.0)
-        direct = jnp.where(visible, state.throughput * f * em.radiance
-                           * (power_heuristic(em.pdf, p_dir) * inv_pdf), 0.0)
+        direct = shared(_direct, visible, state.throughput, f, em.radiance, em.pdf, p_dir)
         radiance = radiance + direct
     else:
         direct = jnp.zeros_like(found)
