@@ -1,6 +1,7 @@
 """The vectorisable elementary functions of `jaxppg.vecmath` against numpy's float64 ones."""
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxppg import vecmath
 
@@ -57,6 +58,15 @@ def test_uniform_rows_are_uniform_and_uncorrelated():
         assert abs(np.corrcoef(a, b)[0, 1]) < bound
     other = np.asarray(vecmath.uniform(jax.random.key(4), (1, n)), np.float64)[0]
     assert abs(np.corrcoef(u[0], other)[0, 1]) < bound
+
+
+@pytest.mark.parametrize("n,fraction", [(1, 1.0), (31, 0.5), (32, 0.0), (1000, 0.3), (33_000, 0.7),
+                                        (70_000, 1.0)])   # one word, part words, many rows of words
+def test_running_count_is_the_inclusive_cumulative_sum(n, fraction):
+    mask = np.random.default_rng(n).random(n) < fraction
+    got = np.asarray(vecmath.running_count(jnp.asarray(mask)))
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, np.cumsum(mask))
 
 
 def test_live_first_is_a_stable_partition_into_two_or_three_parts():
