@@ -284,6 +284,12 @@ def sampling_tables(tree) -> SamplingTables:
     return SamplingTables(half=half, side=side, norm=norm)
 
 
+def _unsigned(index):
+    """A non-negative int32 index as uint32: JAX then adds no wrap of negative indices to the
+    gather (three element-wise operations per gathered lane)."""
+    return index.astype(jnp.uint32)
+
+
 def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=None, thresholds=None):
     """Flat index ``4 n + q`` of the quadrant ending a descent from the D-trees at ``root [N]``.
 
@@ -306,11 +312,11 @@ def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=Non
         if drawing is not None:
             r = vecmath.once(stream_uniform, seed, i)    # vectorised, apart from the gathers
             half, side = thresholds
-            upper = (r >= half[node]).astype(jnp.int32)
-            drawn = 2 * upper + (r >= side[2 * node + upper]).astype(jnp.int32)
+            upper = (r >= half[_unsigned(node)]).astype(jnp.int32)
+            drawn = 2 * upper + (r >= side[_unsigned(2 * node + upper)]).astype(jnp.int32)
             q = jnp.where(drawing, drawn, q)
         slot = 4 * node + q
-        ch = child[slot]
+        ch = child[_unsigned(slot)]
         down = (ch >= 0) & (i + 2 <= depth_limit)           # the child's depth is i + 2
         return jnp.where(code >= 0, jnp.where(down, ch, -1 - slot), code), i + 1
 
