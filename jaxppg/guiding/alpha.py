@@ -207,6 +207,18 @@ def train(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
     return jax.lax.scan(one, state, (jnp.arange(slices), padded))[0]
 
 
+def _pack(fields):
+    """``[SLOTS]`` arrays of 32-bit types as the rows of one float32 array (integers by their
+    bits): a training step's whole state as one loop-carried array, so that XLA on CPU writes
+    it with few kernels (it runs each carried array's update as a kernel of its own)."""
+    return jnp.stack([jax.lax.bitcast_convert_type(f, jnp.float32) for f in fields])
+
+
+def _unpack(packed, like):
+    """The arrays `_pack` packed, with the dtypes of ``like``."""
+    return [jax.lax.bitcast_convert_type(row, f.dtype) for row, f in zip(packed, like)]
+
+
 def _train_slice(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
     """`train` on records sorted at once."""
     num_leaves, num_records = state.theta.shape[0], samples.leaf.shape[0]
@@ -228,8 +240,9 @@ def _train_slice(state: LeafState, samples: SelectionSamples, loss: str) -> Leaf
         leaves = jax.lax.dynamic_slice_in_dim(busiest, g * SLOTS, SLOTS)
         count, start = get(counts, leaves), get(starts, leaves)
 
-        def one(carry):
-            st, taken = carry
+        def one(packed):
+            *fields, taken = _unpack(packed, like)
+            st = jax.tree.unflatten(treedef, fields)
             present = taken + ahead < count                  # [WINDOW, SLOTS]
             index = jnp.minimum(start + taken + ahead, num_records - 1)
             window = SelectionSamples(jnp.broadcast_to(leaves, index.shape), *table[:, index])
@@ -244,11 +257,13 @@ def _train_slice(state: LeafState, samples: SelectionSamples, loss: str) -> Leaf
             weight = st.pending_weight + jnp.sum(jnp.where(within, w, 0.0), axis=0)
             theta, adam = _adam_step(st.theta, st.adam, gradient / jnp.where(stepped, weight, 1.0), stepped)
             st = LeafState(theta, adam, jnp.where(stepped, 0.0, gradient), jnp.where(stepped, 0.0, weight))
-            return st, taken + used
+            return _pack([*jax.tree.leaves(st), taken + used])
 
         local = jax.tree.map(lambda a: get(a, leaves), state)
-        local, _ = jax.lax.while_loop(lambda c: jnp.any(c[1] < count), one,
-                                      (local, jnp.zeros(SLOTS, jnp.int32)))
+        fields, treedef = jax.tree.flatten(local)
+        like = [*fields, jnp.zeros(SLOTS, jnp.int32)]
+        packed = jax.lax.while_loop(lambda c: jnp.any(_unpack(c, like)[-1] < count), one, _pack(like))
+        local = jax.tree.unflatten(treedef, _unpack(packed, like)[:-1])
         return jax.tree.map(lambda a, b: a.at[leaves].set(b, mode="drop"), state, local)
 
     trained_leaves = jnp.sum(counts > 0)
