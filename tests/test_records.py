@@ -50,9 +50,9 @@ def _furnace_records(tmp_path, nee, guided, spp=64, seed=1, raw=False):
     if raw:
         return rec
     data = records.training_data(rec, 1.0)
-    k = MAX_DEPTH - 1
-    radiance = np.asarray(data.irradiance * rec.pdf.reshape(-1)).reshape(k, n)
-    product = np.asarray(data.selection.product).reshape(k, n)
+    shape = rec.valid.shape      # [K, lanes]: more lanes than paths when the batch is chunked
+    radiance = np.asarray(data.irradiance * rec.pdf.reshape(-1)).reshape(shape)
+    product = np.asarray(data.selection.product).reshape(shape)
     f_cos = np.asarray(rec.f_cos).mean(axis=0)
     return radiance, product, f_cos, np.asarray(rec.valid)
 
@@ -79,7 +79,7 @@ def test_furnace_records_are_unbiased(tmp_path, nee, guided):
     for i in range(MAX_DEPTH - 1):
         values = radiance[i][valid[i] & (f_cos[i] > 0)]
         expected = expected_radiance(i, first)
-        assert values.size > 0.3 * valid.shape[1]   # 0.75^i of the paths reach vertex i
+        assert values.size > 0.3 * valid[0].sum()   # 0.75^i of the paths reach vertex i
         if expected == 0:
             assert np.all(values == 0)
             continue
