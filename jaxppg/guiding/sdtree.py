@@ -333,9 +333,15 @@ def leaf_quadrant(pool, root, uv, depth_limit=MAX_DIR_DEPTH):
 
 def _square_density(pool, slot, norm):
     """The density on the square in leaf quadrant ``slot`` of a built D-tree whose root's
-    inverse total is ``norm``. An inner quadrant's sum is its child node's total, so the
-    product over the levels telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root (depth d, sum s)."""
-    return pool.sums.reshape(-1)[slot] * norm * vecmath.pow2(2 * pool.depth[slot >> 2])
+    inverse total is ``norm`` (`_leaf_density` of the quadrant's sum and node depth)."""
+    return _leaf_density(pool.sums.reshape(-1)[slot], pool.depth[slot >> 2], norm)
+
+
+def _leaf_density(s, depth, norm):
+    """The density on the square in a leaf quadrant of sum ``s`` of a node at ``depth``. An
+    inner quadrant's sum is its child node's total, so the product over the levels
+    telescopes: p = prod 4 s_q / Σ s = 4^d s / Σ s_root, ``norm`` = 1 / Σ s_root."""
+    return s * norm * vecmath.pow2(2 * depth)
 
 
 def _place(pool, slot, seed):
@@ -412,7 +418,7 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
     def finish(slot, s, depth, corner):
         built = norm > 0
         drawn = jnp.where(built[None, :], _place_at(slot, depth, corner, seed), u)
-        p = jnp.where(built, s * norm * vecmath.pow2(2 * depth), 1.0) * INV_FOUR_PI
+        p = jnp.where(built, _leaf_density(s, depth, norm), 1.0) * INV_FOUR_PI
         return jnp.where(sampling, from_square(jnp.where(sampling, drawn, given)), w), p
 
     return vecmath.once(finish, slot, *vecmath.once(gathered, slot))
