@@ -94,11 +94,16 @@ def _found(seen, throughput, w_emit, emitted):
     return jnp.where(seen, throughput * w_emit * emitted, 0.0)
 
 
-def _direct(visible, throughput, f, radiance, light_pdf, bsdf_pdf):
-    """β · f · L_e · w_MIS / p_light of a light sample (power heuristic against the
-    direction's sampling density ``bsdf_pdf``), where ``visible``."""
+def _light_weight(light_pdf, bsdf_pdf):
+    """w_MIS / p_light of a light sample: the power heuristic against the direction's
+    sampling density ``bsdf_pdf`` (0 where ``light_pdf`` is 0), one number per lane."""
     inv_pdf = jnp.where(light_pdf > 0, 1.0 / jnp.where(light_pdf > 0, light_pdf, 1.0), 0.0)
-    return jnp.where(visible, throughput * f * radiance * (power_heuristic(light_pdf, bsdf_pdf) * inv_pdf), 0.0)
+    return power_heuristic(light_pdf, bsdf_pdf) * inv_pdf
+
+
+def _direct(visible, throughput, f, radiance, weight):
+    """β · f · L_e · ``weight`` (`_light_weight`) of a light sample, where ``visible``."""
+    return jnp.where(visible, throughput * f * radiance * weight, 0.0)
 
 
 def _local_frame(tris, s, d):
@@ -149,7 +154,10 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         light_pdf = jnp.where(s.valid, lights.hit_emitter_pdf(lt, s, d, hit.t),
                               lights.env_emitter_pdf(lt))
         mis_weighted = ~state.prev_delta & nee_on
-        w_emit = jnp.where(mis_weighted, power_heuristic(state.prev_pdf, light_pdf), 1.0)
+        # the per-lane weights in kernels of their own (vecmath.once): fused into the
+        # colour sums below, XLA would compute them once per channel
+        w_emit = vecmath.once(lambda m, p, q: jnp.where(m, power_heuristic(p, q), 1.0),
+                              mis_weighted, state.prev_pdf, light_pdf)
     # with vertex records, what a bounce finds feeds both the radiance and the records'
     # credit: computed once (else XLA recomputes it inside the credit's scatter operand)
     shared = vecmath.once if keep else (lambda fn, *a: fn(*a))
@@ -173,7 +181,8 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         tmax = jnp.where(usable, em.distance * (1.0 - SHADOW_EPSILON), 0.0)
         visible = usable & ~accel.occluded(scene.accel, shadow_origin, em.direction, tmax)
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
-        direct = shared(_direct, visible, state.throughput, f, em.radiance, em.pdf, p_dir)
+        direct = shared(_direct, visible, state.throughput, f, em.radiance,
+                        vecmath.once(_light_weight, em.pdf, p_dir))
         radiance = radiance + direct
     else:
         direct = jnp.zeros_like(found)
