@@ -68,24 +68,27 @@ def _train(tree, data, key, built, params: GuidingParameters):
 
 
 def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, width, height, spp,
-                  tree, key, built, nee_on, live=None):
+                  tree, key, built, nee_on, live=None, tables=None):
     """``spp`` guided samples per pixel (the first ``live`` paths of them when given):
-    ``(radiance [3, spp·P], Tally, records)``."""
+    ``(radiance [3, spp·P], Tally, records)``; ``tables``: the tree's `sdtree.sampling_tables`
+    (computed here when not given)."""
     num_pixels = width * height
     pixel = jnp.arange(spp * num_pixels, dtype=jnp.int32) % num_pixels
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
                                       vecmath.uniform(k_jitter, (2, spp * num_pixels)))
-    guide = make_guide(tree, selection_probabilities(tree, params), built, nee_on)
+    guide = make_guide(tree, selection_probabilities(tree, params), built, nee_on, tables)
     return trace(arrays, settings, k_trace, origin, direction, guide, live)
 
 
 @partial(jax.jit, static_argnums=(1, 2, 3, 4, 5), donate_argnames=("tree",))
 def render_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
-                  tree, film, root, first_pass, count, built, nee_on, record_weight):
+                  tree, tables, film, root, first_pass, count, built, nee_on, record_weight):
     """The first ``count`` (≤ ``passes``, traced) passes of a batch, sppPerPass paths per
     pixel each, traced with the guide as one compacted wavefront, with the key
-    fold_in(root, first_pass) (the number of passes done before). In a learning iteration
+    fold_in(root, first_pass) (the number of passes done before). ``tables``: the tree's
+    `sdtree.sampling_tables` (the sampling trees change only in refine and build, so an
+    iteration computes them once for all its calls). In a learning iteration
     (``settings.record_vertices > 0``) their vertex records are splatted into the building
     trees and train α. Returns the tree, the film, the batch's `Tally` and the number of
     records rejected. ``tree`` is donated (its buffers become the returned tree's: without
@@ -93,7 +96,8 @@ def render_passes(arrays, settings: PathSettings, params: GuidingParameters, wid
     m = params.spp_per_pass
     k_trace, k_splat = jax.random.split(jax.random.fold_in(root, first_pass))
     radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
-                                         k_trace, built, nee_on, live=count * m * width * height)
+                                         k_trace, built, nee_on, live=count * m * width * height,
+                                         tables=tables)
     rejected = jnp.int32(0)
     if rec is not None:
         tree, rejected = _train(tree, training_data(rec, record_weight), k_splat, built, params)
@@ -123,7 +127,8 @@ class _Compiled:
     """A render's compiled functions, each compiled when first needed (ahead of time, for
     the example arguments' shapes) and the seconds spent compiling kept apart from render
     time: `render_passes` for the learning and for the final iteration, refine and build,
-    an iteration's estimates, the tree's size and the combination of n iterations."""
+    the sampling tables, an iteration's estimates, the tree's size and the combination of n
+    iterations."""
 
     def __init__(self, scene, settings, params, tree, film, root, learning_size, final_size):
         self.scene, self.settings, self.params = scene, settings, params
@@ -148,6 +153,7 @@ class _Compiled:
         if learning:
             self.passes(learning=True)
         self.passes(learning=False)
+        self.tables()
         self.estimates()
         self.tree_size()
         if iterations is not None:
@@ -168,7 +174,12 @@ class _Compiled:
         scene, (tree, film, root) = self.scene, self.example
         return self._ahead(("passes", learning), lambda: render_passes.lower(
             scene.arrays, settings, self.params, scene.width, scene.height, self.size[learning],
-            tree, film, root, np.int32(0), np.int32(1), np.bool_(False), np.bool_(False), np.float32(1.0)))
+            tree, jax.eval_shape(sdtree.sampling_tables, tree), film, root, np.int32(0), np.int32(1),
+            np.bool_(False), np.bool_(False), np.float32(1.0)))
+
+    def tables(self):
+        """`sdtree.sampling_tables` of the tree."""
+        return self._ahead("tables", lambda: sdtree.sampling_tables.lower(self.example[0]))
 
     def estimates(self):
         return self._ahead("estimates", lambda: jax.jit(_iteration_estimates).lower(self.example[1]))
@@ -236,6 +247,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         compile_before = compiled.seconds
         tree, refine_stats = refine.refine(tree, k, m, params.s_tree_threshold, params.d_tree_threshold)
         built = np.bool_(k > 0)
+        tables = compiled.tables()(tree)
         film = film_ops.empty_film(width * height)
         tallies, p = [], 0
 
@@ -254,7 +266,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
                 step = min(step, kickstart_passes - done_passes)
             record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
             tree, film, tally, rej = compiled.passes(not final)(
-                scene.arrays, tree, film, root, np.int32(done_passes), np.int32(step), built,
+                scene.arrays, tree, tables, film, root, np.int32(done_passes), np.int32(step), built,
                 np.bool_(nee_on), np.float32(record_weight))
             if final and (plan is None or bar.enabled):
                 film.samples.block_until_ready()   # the time check needs the work done

@@ -24,9 +24,11 @@ class Guide(NamedTuple):
     nee_on: jnp.ndarray    # [] bool: next-event estimation in this pass (kickstart switches it)
 
 
-def make_guide(tree, alpha, built, nee_on) -> Guide:
-    """The `Guide` of one trace: ``tree`` with what its lookups and draws start from."""
-    return Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), tables=sdtree.sampling_tables(tree),
+def make_guide(tree, alpha, built, nee_on, tables=None) -> Guide:
+    """The `Guide` of one trace: ``tree`` with what its lookups and draws start from
+    (``tables``: its `sdtree.sampling_tables`, computed here when not given)."""
+    tables = sdtree.sampling_tables(tree) if tables is None else tables
+    return Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), tables=tables,
                  alpha=alpha, built=built, nee_on=nee_on)
 
 
