@@ -415,11 +415,15 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
         node = slot >> 2
         return pool.sums.reshape(-1)[slot], pool.depth[node], vecmath.take(pool.corner, node)
 
+    def square_point(slot, depth, corner):
+        drawn = jnp.where((norm > 0)[None, :], _place_at(slot, depth, corner, seed), u)
+        return jnp.where(sampling, drawn, given)
+
     def finish(slot, s, depth, corner):
-        built = norm > 0
-        drawn = jnp.where(built[None, :], _place_at(slot, depth, corner, seed), u)
-        p = jnp.where(built, _leaf_density(s, depth, norm), 1.0) * INV_FOUR_PI
-        return jnp.where(sampling, from_square(jnp.where(sampling, drawn, given)), w), p
+        # the point once: inside the [3, N] direction XLA would place it once per coordinate
+        point = vecmath.once(square_point, slot, depth, corner)
+        p = jnp.where(norm > 0, _leaf_density(s, depth, norm), 1.0) * INV_FOUR_PI
+        return jnp.where(sampling, from_square(point), w), p
 
     return vecmath.once(finish, slot, *vecmath.once(gathered, slot))
 
