@@ -338,7 +338,8 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
 
     def chunk(c, active, tree):
         p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
-        uv = to_square(jnp.where(active[None, :], _lanes(w, c, size), 0.0))
+        # once: XLA would map the directions again inside each consumer of uv
+        uv = vecmath.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), _lanes(w, c, size))
         here = leaf_of(tree, p, grid) if leaf is None else _lanes(leaf, c, size)
         if spatial_filter == "stochastic":
             # once: XLA would recompute the jitter inside each consumer (lookup, output)
