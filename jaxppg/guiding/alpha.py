@@ -193,18 +193,22 @@ def train(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
     if n <= TRAIN_SLICE:
         return _train_slice(state, samples, loss)
     ok = usable(samples)
-    order = vecmath.live_first(ok)                 # usable records first, in record order
     slices = -(-n // TRAIN_SLICE)
-    padded = jax.tree.map(lambda a: jnp.pad(vecmath.take(a, order), (0, slices * TRAIN_SLICE - n))
-                          .reshape(slices, -1), samples)
+    # usable records first, in record order; a slice gathers its own (past the usable ones,
+    # the padding repeats record 0, unusable or already trained: it is marked unusable)
+    order = jnp.pad(vecmath.live_first(ok), (0, slices * TRAIN_SLICE - n))
     live = jnp.sum(ok)
 
-    def one(st, part):
-        index, records = part
-        return jax.lax.cond(index * TRAIN_SLICE < live, lambda st: _train_slice(st, records, loss),
-                            lambda st: st, st), None
+    def trained(st, index):
+        at = jax.lax.dynamic_slice_in_dim(order, index * TRAIN_SLICE, TRAIN_SLICE)
+        records = jax.tree.map(lambda a: vecmath.take(a, at), samples)
+        beyond = index * TRAIN_SLICE + jnp.arange(TRAIN_SLICE) >= live
+        return _train_slice(st, records._replace(weight=jnp.where(beyond, 0.0, records.weight)), loss)
 
-    return jax.lax.scan(one, state, (jnp.arange(slices), padded))[0]
+    def one(st, index):
+        return jax.lax.cond(index * TRAIN_SLICE < live, trained, lambda st, _: st, st, index), None
+
+    return jax.lax.scan(one, state, jnp.arange(slices))[0]
 
 
 def _pack(fields):

@@ -296,15 +296,19 @@ def _spatial_record(tree, p, leaf, uv, energy, weight, active, spatial_filter, d
     return _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key)
 
 
-def _pack(mask, arrays, size, then=None):
-    """The lanes where ``mask`` holds first (then those where ``then`` holds: a stable
-    partition, `vecmath.live_first`) in every array ``[..., M]``, padded with zeros to a
-    multiple of ``size`` lanes, and the number of lanes packed (where either holds)."""
+def _packing(mask, size, then=None):
+    """The order that puts the lanes where ``mask`` holds first (then those where ``then``
+    holds: a stable partition, `vecmath.live_first`), padded to a multiple of ``size`` lanes
+    (with lane 0), and the number of lanes packed (where either holds)."""
     n = mask.shape[0]
-    perm = vecmath.live_first(mask, then)
-    mask = mask if then is None else mask | then
-    pad = lambda a: jnp.pad(vecmath.take(a, perm), [(0, 0)] * (a.ndim - 1) + [(0, (-n) % size)])
-    return [pad(a) for a in arrays], jnp.sum(mask, dtype=jnp.int32)
+    perm = jnp.pad(vecmath.live_first(mask, then), (0, (-n) % size))
+    return perm, jnp.sum(mask if then is None else mask | then, dtype=jnp.int32)
+
+
+def _pack(mask, arrays, size, then=None):
+    """Every array ``[..., M]`` in the order of `_packing`, and the number of lanes packed."""
+    perm, count = _packing(mask, size, then)
+    return [vecmath.take(a, perm) for a in arrays], count
 
 
 def _over_chunks(live, size, chunk, carry):
@@ -329,24 +333,25 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
     valid = finite & (weight > 0) & (value >= 0)
     rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
     size = min(CHUNK, valid.shape[0])
-    # energy first: the chunks past them hold only weight and skip the directional filter
-    packed, live = _pack(valid & (energy > 0), (x, w, energy, weight) + (() if leaf is None else (leaf,)),
-                         size, then=valid)
-    (x, w, energy, weight), leaf = packed[:4], (packed[4] if leaf is not None else None)
+    # energy first: the chunks past them hold only weight and skip the directional filter;
+    # each chunk gathers its own records (the lanes past the packed ones are never gathered)
+    order, live = _packing(valid & (energy > 0), size, then=valid)
     k_s, k_d = jax.random.split(key)
     grid = leaf_grid(tree)                  # recording changes no spatial node
 
     def chunk(c, active, tree):
-        p = to_cube(tree, jnp.where(active[None, :], _lanes(x, c, size), 0.0))
+        at = _lanes(order, c, size)
+        x_c, w_c, e_c, weight_c = (vecmath.take(a, at) for a in (x, w, energy, weight))
+        p = to_cube(tree, jnp.where(active[None, :], x_c, 0.0))
         # once: XLA would map the directions again inside each consumer of uv
-        uv = vecmath.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), _lanes(w, c, size))
-        here = leaf_of(tree, p, grid) if leaf is None else _lanes(leaf, c, size)
+        uv = vecmath.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), w_c)
+        here = leaf_of(tree, p, grid) if leaf is None else leaf[at]
         if spatial_filter == "stochastic":
             # once: XLA would recompute the jitter inside each consumer (lookup, output)
             p = vecmath.once(_jittered, tree, p, here, jax.random.fold_in(k_s, c))
             here = leaf_of(tree, p, grid)
-        return _spatial_record(tree, p, here, uv, _lanes(energy, c, size), _lanes(weight, c, size),
-                               active, spatial_filter, directional_filter, jax.random.fold_in(k_d, c))
+        return _spatial_record(tree, p, here, uv, e_c, weight_c, active, spatial_filter,
+                               directional_filter, jax.random.fold_in(k_d, c))
 
     return _over_chunks(live, size, chunk, tree), rejected
 
