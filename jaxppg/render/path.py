@@ -94,6 +94,12 @@ def _found(seen, throughput, w_emit, emitted):
     return jnp.where(seen, throughput * w_emit * emitted, 0.0)
 
 
+def _emission_weight(mis_weighted, bsdf_pdf, light_pdf):
+    """w_MIS of emission found by a sampled direction of density ``bsdf_pdf``: the power
+    heuristic against NEE's ``light_pdf`` where ``mis_weighted``, else 1; one number per lane."""
+    return jnp.where(mis_weighted, power_heuristic(bsdf_pdf, light_pdf), 1.0)
+
+
 def _light_weight(light_pdf, bsdf_pdf):
     """w_MIS / p_light of a light sample: the power heuristic against the direction's
     sampling density ``bsdf_pdf`` (0 where ``light_pdf`` is 0), one number per lane."""
@@ -156,8 +162,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         mis_weighted = ~state.prev_delta & nee_on
         # the per-lane weights in kernels of their own (vecmath.once): fused into the
         # colour sums below, XLA would compute them once per channel
-        w_emit = vecmath.once(lambda m, p, q: jnp.where(m, power_heuristic(p, q), 1.0),
-                              mis_weighted, state.prev_pdf, light_pdf)
+        w_emit = vecmath.once(_emission_weight, mis_weighted, state.prev_pdf, light_pdf)
     # with vertex records, what a bounce finds feeds both the radiance and the records'
     # credit: computed once (else XLA recomputes it inside the credit's scatter operand)
     shared = vecmath.once if keep else (lambda fn, *a: fn(*a))
