@@ -113,11 +113,17 @@ def main():
     print(f"  from the grid  {n / best / 1e6:7.3f} M/s   (grid built in the same call)")
     leaf = sdtree.leaf_index(tree, x)[0]
 
-    def sample_pdf(t, leaf, u, w):
-        ws, ps = sdtree.sample(t, leaf, u)
-        return ws, ps, sdtree.pdf(t, leaf, w)
+    # the sampling tables change only in refine and build: the renderer makes them once per
+    # iteration, so they are made once here too (and timed on their own)
+    first, best = timed(sdtree.sampling_tables, tree)
+    print(f"sampling tables  {best * 1e3:7.1f} ms    (once per iteration)")
+    tables = sdtree.sampling_tables(tree)
 
-    first, best = timed(jax.jit(sample_pdf), tree, leaf, u, w)
+    def sample_pdf(t, tables, leaf, u, w):
+        ws, ps = sdtree.sample(t, leaf, u, tables)
+        return ws, ps, sdtree.pdf(t, leaf, w, tables)
+
+    first, best = timed(jax.jit(sample_pdf), tree, tables, leaf, u, w)
     print(f"sample + pdf     {n / best / 1e6:7.3f} M/s   (compile {first - best:.1f} s)")
 
     pairs = ([(s, d) for s in splat.FILTERS for d in splat.FILTERS] if args.full else

@@ -296,6 +296,10 @@ def test_sample_or_pdf_mixes_sampling_and_evaluating_lanes():
     np.testing.assert_allclose(np.asarray(p)[~pick], np.asarray(sdtree.pdf(tree, leaf, given))[~pick], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(w)[:, pick], np.asarray(w_s)[:, pick], atol=1e-6)
     np.testing.assert_allclose(np.asarray(p)[pick], np.asarray(p_s)[pick], rtol=1e-6)
+    # the sampling tables made once (as the renderer does per iteration) change nothing
+    tables = sdtree.sampling_tables(tree)
+    for got, want in zip(sdtree.sample(tree, leaf, u, tables), (w_s, p_s)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 # ---------------------------------------------------------------- several leaves, lookup

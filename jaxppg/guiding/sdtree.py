@@ -429,7 +429,8 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
 
 
 @jax.jit
-def sample(tree, leaf, u):
-    """Directions from the leaves' sampling D-trees: ``u [2, N]`` in [0,1)^2 -> ``(w[3,N], pdf[N])``."""
+def sample(tree, leaf, u, tables=None):
+    """Directions from the leaves' sampling D-trees: ``u [2, N]`` in [0,1)^2 -> ``(w[3,N], pdf[N])``
+    (``tables`` as for `pdf`)."""
     return sample_or_pdf(tree, leaf, u, jnp.zeros((3,) + leaf.shape, jnp.float32),
-                         jnp.ones(leaf.shape, bool))
+                         jnp.ones(leaf.shape, bool), tables)
