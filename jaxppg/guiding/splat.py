@@ -296,13 +296,13 @@ def _spatial_record(tree, p, leaf, uv, energy, weight, active, spatial_filter, d
     return _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key)
 
 
-def _packing(mask, size, then=None):
-    """The order that puts the lanes where ``mask`` holds first (then those where ``then``
-    holds: a stable partition, `vecmath.live_first`), padded to a multiple of ``size`` lanes
+def _packing(first, then, size):
+    """The order that puts the lanes where ``first`` holds first, then those where ``then``
+    holds (a stable partition, `vecmath.live_first`), padded to a multiple of ``size`` lanes
     (with lane 0), and the number of lanes packed (where either holds)."""
-    n = mask.shape[0]
-    perm = jnp.pad(vecmath.live_first(mask, then), (0, (-n) % size))
-    return perm, jnp.sum(mask if then is None else mask | then, dtype=jnp.int32)
+    n = first.shape[0]
+    perm = jnp.pad(vecmath.live_first(first, then), (0, (-n) % size))
+    return perm, jnp.sum(first | then, dtype=jnp.int32)
 
 
 def _sparse_pack(mask, arrays):
@@ -340,7 +340,7 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
     size = min(CHUNK, valid.shape[0])
     # energy first: the chunks past them hold only weight and skip the directional filter;
     # each chunk gathers its own records (the lanes past the packed ones are never gathered)
-    order, live = _packing(valid & (energy > 0), size, then=valid)
+    order, live = _packing(valid & (energy > 0), valid, size)
     k_s, k_d = jax.random.split(key)
     grid = leaf_grid(tree)                  # recording changes no spatial node
 
