@@ -20,16 +20,16 @@ of a box footprint outside the cube or square, and clamps a jittered point into 
 
 Cost with fixed shapes. ``nearest`` and ``stochastic`` are one or two fixed-shape descents
 (while loops over depth). Directional ``box``: the footprint is as large as the leaf
-quadrant at ω, so it overlaps at most a 2 x 2 block of cells of that side; one descent per
-cell (bounded by the depth) ends in a leaf quadrant at least as large as the cell, which
-takes its overlap at once, or in the cell itself refined further. Only those, partly
-covered, are walked: depth first and stacklessly (child pointers down, parent pointers up),
-a ``lax.while_loop`` over ``WALK_LANES`` lanes fed from the packed queue of such cells (a lane
-whose walk ends takes its next cell). A walk step enters a node (splatting at
-once into all its overlapped leaf quadrants) or leaves it; a quadrant that the footprint
-covers wholly gets its energy as one sum, which holds for the quadrant's whole subtree
-(spread uniformly over it: `refine.push_down`, before the build), so the walk enters only
-the nodes the footprint's border crosses. Spatial ``box`` first descends to the deepest node
+quadrant at ω, so it overlaps at most a 2 x 2 block of cells of that side, one of them that
+leaf quadrant; one descent per other cell (bounded by the depth) ends in a leaf quadrant at
+least as large as the cell, which takes its overlap at once, or in the cell itself refined
+further. Only those, partly covered, are walked: depth first and stacklessly (child pointers
+down, parent pointers up), a ``lax.while_loop`` over ``WALK_LANES`` lanes fed from a queue of
+such cells that the whole splat fills (a lane whose walk ends takes its next cell). A walk
+step enters a node (splatting at once into all its overlapped leaf quadrants) or leaves it;
+a quadrant that the footprint covers wholly gets its energy as one sum, which holds for the
+quadrant's whole subtree (spread uniformly over it: `refine.push_down`, before the build),
+so the walk enters only the nodes the footprint's border crosses. Spatial ``box`` first descends to the deepest node
 that contains the whole footprint and walks its subtree the same way; one step visits a
 node (splatting into it if it is an overlapped leaf) or climbs one level, and a step that
 reaches a leaf runs the directional filter for the whole batch (masked), so ``box``/``box``
@@ -38,7 +38,7 @@ O(lanes) work; a footprint overlaps at most the nodes of its tree, so the walks 
 The valid records are packed once, those carrying energy first, and splatted ``CHUNK`` at a
 time, weight and energy together; a chunk (or a spatial walk step) without energy skips the
 directional filter, so records of paths that found no light cost a leaf lookup (none when
-the caller passes the leaves) and a weight scatter, and a long walk holds up only its chunk.
+the caller passes the leaves) and a weight scatter.
 
 Records with a non-finite position, direction, value, weight or energy, a negative value or a
 negative weight change nothing and are counted as rejected. A weight of exactly 0 marks an
@@ -46,6 +46,7 @@ unused lane (ignored, not counted). A value of 0 adds weight but no energy, as i
 reference (the S-tree refinement counts samples, not energy).
 """
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -92,49 +93,96 @@ def _dir_footprint(uv, size):
     return jnp.stack([fu, uv[1] - 0.5 * size])
 
 
-def _dir_cells(pool, root, f, depth):
+def _dir_cells(pool, root, uv, f, depth, own):
     """The 2 x 2 block of cells of side s = 2^-depth (the footprint's own level) that the
     footprint ``[f, f + s]²`` can overlap, as ``[4, N]`` lanes: the overlap area, and the
     deepest node quadrant containing the cell — ``(node, q, child)``: a leaf
     quadrant as large as the cell or larger (``child < 0``), or the cell itself, refined
-    (``child ≥ 0``)."""
+    (``child ≥ 0``). The cell holding ``uv`` is its leaf quadrant ``own = (node, q)``; the
+    other three are found by descents bounded by the depth."""
     s = _side(depth)
-    cell = jnp.floor(f / s)[:, None, :] + _QUADRANT_BITS[:, :, None]     # [2, 4, N], exact
+    first = jnp.floor(f / s)                                           # the block's first cell
+    cell = first[:, None, :] + _QUADRANT_BITS[:, :, None]              # [2, 4, N], exact
     lo = cell * s
     area = _overlap(f[0], f[0] + s, lo[0], lo[0] + s) * _overlap(f[1], f[1] + s, lo[1], lo[1] + s)
+    at = (jnp.floor(uv / s) - first).astype(jnp.int32)                 # uv's cell in the block
+    mine = at[0] + 2 * at[1]
+    others = (mine[None, :] + jnp.arange(1, 4, dtype=jnp.int32)[:, None]) & 3    # [3, N]
+    other = first[:, None, :] + jnp.stack([others & 1, others >> 1]).astype(jnp.float32)
+    lo = other * s
     centre = jnp.stack([lo[0], lo[1] - jnp.floor(lo[1])]) + 0.5 * s    # v wrapped into [0, 1)
     centre = jnp.clip(centre.reshape(2, -1), 0.0, ONE_MINUS)            # (u > 1: no overlap)
-    node, q, _ = _dir_leaf(pool, jnp.tile(root, 4), centre, jnp.tile(depth, 4))
+    node, q, _ = _dir_leaf(pool, jnp.tile(root, 3), centre, jnp.tile(depth, 3))
     ch = pool.child[node, q]
-    return area, node.reshape(4, -1), q.reshape(4, -1), ch.reshape(4, -1)
+    # row k of the block: the own cell, or the other cell j = (k − mine − 1) mod 4
+    row = (jnp.arange(4, dtype=jnp.int32)[:, None] - mine[None, :] - 1) & 3     # [4, N]
+    pick = lambda a, mine_value: jnp.where(row == 3, mine_value[None, :], jnp.where(
+        row == 0, a[0][None, :], jnp.where(row == 1, a[1][None, :], a[2][None, :])))
+    three = lambda a: a.reshape(3, -1)
+    return (area, pick(three(node), own[0]), pick(three(q), own[1]),
+            pick(three(ch), jnp.full_like(own[0], -1)))
 
 
-def _dir_walk(pool, sums, queue, count, f, s, energy):
-    """Splat the parts of footprints that fall into cells refined below their level: for each
-    of the first ``count`` cells of ``queue = (start [Q], record [Q])``, the part of the
-    record's footprint ``[f, f + s]²`` inside the subtree of node ``start`` (a cell of side
-    ``s``). Each is a stackless depth-first walk that enters only the nodes the footprint
-    partly overlaps, one step per node entered or left. Entering a node splats into all its
-    overlapped leaf quadrants and all its wholly covered inner quadrants at once (the latter
-    hold it for their subtree, see `refine.push_down`); then the walk descends into the first
-    partly overlapped child node at a slot >= `slot`, or leaves the node (to the parent,
-    resuming after this node's slot).
+class WalkQueue(NamedTuple):
+    """Cells of directional box footprints refined below the footprint's level, waiting for
+    their walk (`_dir_walk`): the first ``count`` columns of ``cells``. A splat collects them
+    over all its chunks and walks them together: a walk loop runs for its longest walk, so
+    walking once per splat, not once per chunk, pays that tail once."""
+    cells: jnp.ndarray     # float32 [5, Q]: the cell's node (int32 bits), the footprint's lower
+    #                        corner (u, v) and side s, the record's energy
+    count: jnp.ndarray     # [] int32
+
+
+def _empty_queue(capacity):
+    return WalkQueue(jnp.zeros((5, capacity), jnp.float32), jnp.int32(0))
+
+
+def _enqueue(pool, queue, walk, start, corner, side, energy):
+    """Append the lanes where ``walk`` holds (``[M]`` each, ``corner [2, M]``; M at most the
+    queue's capacity) to ``queue``, walking those it holds first if they would not fit:
+    ``(pool, queue)``. The lanes are written to their columns by one scatter that drops the
+    others."""
+    n = jnp.sum(walk, dtype=jnp.int32)
+    capacity = queue.cells.shape[1]
+    pool, queue = jax.lax.cond(queue.count + n > capacity, _flush, lambda p, q: (p, q), pool, queue)
+    lane = jnp.arange(walk.shape[0], dtype=jnp.int32)
+    at = jnp.where(walk, queue.count + vecmath.running_count(walk) - 1, capacity + lane)
+    columns = jnp.concatenate([jax.lax.bitcast_convert_type(start, jnp.float32)[None], corner,
+                               side[None], energy[None]])
+    cells = queue.cells.at[:, at].set(columns, mode="drop", unique_indices=True)
+    return pool, WalkQueue(cells, queue.count + n)
+
+
+def _flush(pool, queue):
+    """Walk every queued cell: ``(pool, queue emptied)``."""
+    sums = jax.lax.cond(queue.count > 0, _dir_walk, lambda pool, queue: pool.sums, pool, queue)
+    return pool._replace(sums=sums), queue._replace(count=jnp.int32(0))
+
+
+def _dir_walk(pool, queue):
+    """The building sums with the parts of the queued footprints inside their cells splatted:
+    for each queued cell (node ``start``, of the footprint's side s), the part of the
+    footprint ``[corner, corner + s]²`` inside the node's subtree. Each is a stackless
+    depth-first walk that enters only the nodes the footprint partly overlaps, one step per
+    node entered or left. Entering a node splats into all its overlapped leaf quadrants and
+    all its wholly covered inner quadrants at once (the latter hold it for their subtree, see
+    `refine.push_down`); then the walk descends into the first partly overlapped child node at
+    a slot >= `slot`, or leaves the node (to the parent, resuming after this node's slot).
 
     ``WALK_LANES`` = W walks run at once: lane l walks cells l, l + W, l + 2 W, …, taking the
     next in the step after its walk ends, so the loop runs about (its cells) / W steps plus
     a long walk's (most walks end on entering the cell's node). A lane's state is its cell in
     the queue and one int32, 16 node + 2 slot + entered (−1: free), the node's square coming
     from the pool's corners and depths."""
-    start_q, record_q = queue
-    lanes = min(WALK_LANES, start_q.shape[0])
+    count = queue.count
+    lanes = min(WALK_LANES, queue.cells.shape[1])
 
     def footprint(cell):
         """Per lane: the walk's start node, the corner of its footprint (v taken within 1/2
         of the cell: the copy of v's wrap there, so that no wrap is left), side and energy."""
-        cell = jnp.minimum(cell, start_q.shape[0] - 1)
-        start, rec = start_q[cell], record_q[cell]
-        fv = f[1, rec]
-        return start, jnp.stack([f[0, rec], fv + jnp.round(pool.corner[1, start] - fv)]), s[rec], energy[rec]
+        start_bits, fu, fv, s, energy = vecmath.take(queue.cells, cell)
+        start = jax.lax.bitcast_convert_type(start_bits, jnp.int32)
+        return start, jnp.stack([fu, fv + jnp.round(pool.corner[1, start] - fv)]), s, energy
 
     def quadrants(node, f, s):
         """Per quadrant of the lane's node (``[4, N]`` each): overlap, child, wholly covered."""
@@ -167,35 +215,35 @@ def _dir_walk(pool, sums, queue, count, f, s, energy):
         return sums, code, cell
 
     busy = lambda st: jnp.any(st[1] >= 0) | jnp.any(st[2] + lanes < count)
-    init = (sums, jnp.full(lanes, -1, jnp.int32), jnp.arange(lanes, dtype=jnp.int32) - lanes)
+    init = (pool.sums, jnp.full(lanes, -1, jnp.int32), jnp.arange(lanes, dtype=jnp.int32) - lanes)
     return jax.lax.while_loop(busy, body, init)[0]
 
 
-def _dir_box(pool, root, uv, energy, active):
+def _dir_box(pool, queue, root, uv, energy, active):
     """Exact box filter in the square. The footprint has the side s of the leaf quadrant at
     ``uv``, so it overlaps at most a 2 x 2 block of cells of side s. One bounded descent per
     cell finds the quadrant holding it: a leaf quadrant (or the cell, wholly covered) gets
     the overlap at once; only a cell refined below its level and partly covered needs a walk
-    of its subtree (`_dir_walk`). These are packed and walked, so a walk's length is set by
-    how much finer the neighbouring cells are, not by the depth."""
-    _, _, depth = _dir_leaf(pool, root, uv)
+    of its subtree, which is queued (`WalkQueue`). A walk's length is set by how much finer
+    the neighbouring cells are, not by the depth. Returns ``(pool, queue)``."""
+    own_node, own_q, depth = _dir_leaf(pool, root, uv)
     s = _side(depth)
     f = _dir_footprint(uv, s)
-    # once: XLA would recompute the cells inside each consumer (splat, walk mask, packing)
-    area, node, q, ch = vecmath.once(_dir_cells, pool, root, f, depth)
+    # once: XLA would recompute the cells inside each consumer (splat, walk mask, queue)
+    area, node, q, ch = vecmath.once(_dir_cells, pool, root, uv, f, depth, (own_node, own_q))
     covered = area >= s * s
-    sums = _add_quadrant(pool.sums, node, q, energy * area / (s * s),
-                         active & (area > 0) & ((ch < 0) | covered))
+    pool = pool._replace(sums=_add_quadrant(pool.sums, node, q, energy * area / (s * s),
+                                            active & (area > 0) & ((ch < 0) | covered)))
     walk = (active & (area > 0) & (ch >= 0) & ~covered).reshape(-1)    # [4N] cell lanes
-    record = jnp.arange(walk.shape[0], dtype=jnp.int32) % root.shape[0]
-    queue, count = _sparse_pack(walk, (ch.reshape(-1), record))
-    return pool._replace(sums=_dir_walk(pool, sums, queue, count, f, s, energy))
+    tile = lambda a: jnp.tile(a, 4)
+    return _enqueue(pool, queue, walk, ch.reshape(-1), jnp.tile(f, (1, 4)), tile(s), tile(energy))
 
 
-def _dir_record(pool, root, uv, energy, active, directional_filter, key):
-    """Splat ``energy`` at square coordinates ``uv`` into the D-trees at ``root``."""
+def _dir_record(pool, queue, root, uv, energy, active, directional_filter, key):
+    """Splat ``energy`` at square coordinates ``uv`` into the D-trees at ``root``:
+    ``(pool, queue)`` (the box filter queues walks, see `WalkQueue`)."""
     if directional_filter == "box":
-        return _dir_box(pool, root, uv, energy, active)
+        return _dir_box(pool, queue, root, uv, energy, active)
     if directional_filter == "stochastic":
         s = _side(_dir_leaf(pool, root, uv)[2])
         f = _dir_footprint(uv, s)
@@ -203,24 +251,24 @@ def _dir_record(pool, root, uv, energy, active, directional_filter, key):
         uv = jnp.stack([jnp.clip(j[0], 0.0, ONE_MINUS),
                         jnp.clip(j[1] - jnp.floor(j[1]), 0.0, ONE_MINUS)])
     node, q, _ = _dir_leaf(pool, root, uv)
-    return pool._replace(sums=_add_quadrant(pool.sums, node, q, energy, active))
+    return pool._replace(sums=_add_quadrant(pool.sums, node, q, energy, active)), queue
 
 
-def _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key):
+def _leaf_record(tree, queue, leaf, uv, energy, weight, active, directional_filter, key):
     """Where ``active``: add ``weight`` to spatial ``leaf`` and, where ``energy`` is positive,
-    splat it into the leaf's building D-tree."""
+    splat it into the leaf's building D-tree: ``(tree, queue)``."""
     s_cap = tree.s_child.shape[0]
     tree = tree._replace(build_weight=tree.build_weight.at[jnp.where(active, leaf, s_cap)].add(
         jnp.where(active, weight, 0.0), mode="drop"))
     carries = active & (energy > 0)
-    building = jax.lax.cond(jnp.any(carries), lambda pool: _dir_record(
-        pool, tree.build_root[leaf], uv, energy, carries, directional_filter, key), lambda pool: pool,
-        tree.building)
-    return tree._replace(building=building)
+    building, queue = jax.lax.cond(jnp.any(carries), lambda pool, queue: _dir_record(
+        pool, queue, tree.build_root[leaf], uv, energy, carries, directional_filter, key),
+        lambda pool, queue: (pool, queue), tree.building, queue)
+    return tree._replace(building=building), queue
 
 
 def _leaf_extent(tree, leaf):
-    return tree.s_hi[:, leaf] - tree.s_lo[:, leaf]
+    return vecmath.take(tree.s_hi, leaf) - vecmath.take(tree.s_lo, leaf)
 
 
 def _spatial_footprint(p, ext):
@@ -231,13 +279,14 @@ def _spatial_footprint(p, ext):
 def _jittered(tree, p, leaf, key):
     """The stochastic spatial filter's point: ``p`` moved uniformly within the footprint
     (the size of its ``leaf``, kept inside the cube)."""
-    ext = _leaf_extent(tree, leaf)
+    # once: in a kernel with the gathers, XLA on CPU would run the arithmetic as scalar code
+    ext = vecmath.once(_leaf_extent, tree, leaf)
     return jnp.clip(_spatial_footprint(p, ext) + ext * vecmath.uniform(key, p.shape), 0.0, ONE_MINUS)
 
 
-def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, key):
+def _spatial_box(tree, queue, p, leaf, uv, energy, weight, active, directional_filter, key):
     """Exact box filter over the S-tree leaves (``leaf`` holds ``p``): stackless depth-first
-    walk, nested D-tree splats."""
+    walk, nested D-tree splats: ``(tree, queue)``."""
     n = p.shape[1]
     ext = _leaf_extent(tree, leaf)
     f0 = _spatial_footprint(p, ext)
@@ -258,10 +307,10 @@ def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, 
                                (jnp.zeros(n, jnp.int32), active, jnp.int32(0), jnp.bool_(True)))[0]
 
     def cond(st):
-        return jnp.any(~st[3])
+        return jnp.any(~st[4])
 
     def body(st):
-        t, node, climb, done, it = st
+        t, queue, node, climb, done, it = st
         lo, hi = t.s_lo[:, node], t.s_hi[:, node]
         ov = jnp.prod(_overlap(f0, f1, lo, hi), axis=0)
         ch = t.s_child[node]
@@ -269,8 +318,8 @@ def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, 
         descend = visit & (ov > 0) & (ch >= 0)
         emit = visit & (ov > 0) & (ch < 0)
         frac = ov * inv_vol
-        t = _leaf_record(t, node, uv, energy * frac, weight * frac, emit, directional_filter,
-                         jax.random.fold_in(key, it))
+        t, queue = _leaf_record(t, queue, node, uv, energy * frac, weight * frac, emit,
+                                directional_filter, jax.random.fold_in(key, it))
         # after visiting `node` without descending (or on climbing into it): its sibling, or up
         leave = (visit & ~descend) | (~done & climb)
         at_start = node == start
@@ -282,18 +331,19 @@ def _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, 
                                                jnp.where(to_parent, t.s_parent[node], node)))
         climb = jnp.where(descend | to_sibling, False, jnp.where(to_parent, True, climb))
         done = done | (leave & at_start)
-        return t, nxt, climb, done, it + 1
+        return t, queue, nxt, climb, done, it + 1
 
-    init = (tree, start, jnp.zeros(n, bool), ~active, jnp.int32(0))
-    return jax.lax.while_loop(cond, body, init)[0]
+    init = (tree, queue, start, jnp.zeros(n, bool), ~active, jnp.int32(0))
+    return jax.lax.while_loop(cond, body, init)[:2]
 
 
-def _spatial_record(tree, p, leaf, uv, energy, weight, active, spatial_filter, directional_filter, key):
+def _spatial_record(tree, queue, p, leaf, uv, energy, weight, active, spatial_filter,
+                    directional_filter, key):
     """The spatial filter (``p`` already jittered for ``stochastic``, ``leaf`` the leaf holding
-    it), then the leaf records."""
+    it), then the leaf records: ``(tree, queue)``."""
     if spatial_filter == "box":
-        return _spatial_box(tree, p, leaf, uv, energy, weight, active, directional_filter, key)
-    return _leaf_record(tree, leaf, uv, energy, weight, active, directional_filter, key)
+        return _spatial_box(tree, queue, p, leaf, uv, energy, weight, active, directional_filter, key)
+    return _leaf_record(tree, queue, leaf, uv, energy, weight, active, directional_filter, key)
 
 
 def _packing(first, then, size):
@@ -303,17 +353,6 @@ def _packing(first, then, size):
     n = first.shape[0]
     perm = jnp.pad(vecmath.live_first(first, then), (0, (-n) % size))
     return perm, jnp.sum(first | then, dtype=jnp.int32)
-
-
-def _sparse_pack(mask, arrays):
-    """The lanes of every array ``[M]`` where ``mask`` holds, first and in order (the rest
-    zeros), and their number: each written to its place by a scatter that drops the other
-    lanes (~1.5x cheaper than `vecmath.live_first` and a gather where few lanes hold)."""
-    n = mask.shape[0]
-    lane = jnp.arange(n, dtype=jnp.int32)
-    place = vecmath.running_count(mask)
-    at = jnp.where(mask, place - 1, n + lane)            # the others: distinct and out of range
-    return [jnp.zeros_like(a).at[at].set(a, mode="drop", unique_indices=True) for a in arrays], place[-1]
 
 
 def _over_chunks(live, size, chunk, carry):
@@ -344,9 +383,11 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
     k_s, k_d = jax.random.split(key)
     grid = leaf_grid(tree)                  # recording changes no spatial node
 
-    def chunk(c, active, tree):
+    def chunk(c, active, carry):
+        tree, queue = carry
         at = _lanes(order, c, size)
-        x_c, w_c, e_c, weight_c = (vecmath.take(a, at) for a in (x, w, energy, weight))
+        # once: in a kernel with the gathers, XLA on CPU would run their consumers as scalar code
+        x_c, w_c, e_c, weight_c = vecmath.once(lambda at: [vecmath.take(a, at) for a in (x, w, energy, weight)], at)
         p = to_cube(tree, jnp.where(active[None, :], x_c, 0.0))
         # once: XLA would map the directions again inside each consumer of uv
         uv = vecmath.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), w_c)
@@ -355,10 +396,15 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
             # once: XLA would recompute the jitter inside each consumer (lookup, output)
             p = vecmath.once(_jittered, tree, p, here, jax.random.fold_in(k_s, c))
             here = leaf_of(tree, p, grid)
-        return _spatial_record(tree, p, here, uv, e_c, weight_c, active, spatial_filter,
+        return _spatial_record(tree, queue, p, here, uv, e_c, weight_c, active, spatial_filter,
                                directional_filter, jax.random.fold_in(k_d, c))
 
-    return _over_chunks(live, size, chunk, tree), rejected
+    # a chunk queues at most 4 cells per record (the spatial box filter: per walk step)
+    queue = _empty_queue(4 * size) if directional_filter == "box" else None
+    tree, queue = _over_chunks(live, size, chunk, (tree, queue))
+    if queue is not None:
+        tree = tree._replace(building=_flush(tree.building, queue)[0])
+    return tree, rejected
 
 
 def record(tree, x, w, value, weight, key, spatial_filter="nearest", directional_filter="nearest",
