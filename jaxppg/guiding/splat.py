@@ -24,17 +24,18 @@ quadrant at ω, so it overlaps at most a 2 x 2 block of cells of that side, one 
 leaf quadrant; one descent per other cell (bounded by the depth) ends in a leaf quadrant at
 least as large as the cell, which takes its overlap at once, or in the cell itself refined
 further. Only those, partly covered, are walked: depth first and stacklessly (child pointers
-down, parent pointers up), a ``lax.while_loop`` over ``WALK_LANES`` lanes fed from a queue of
-such cells that the whole splat fills (a lane whose walk ends takes its next cell). A walk
-step enters a node (splatting at once into all its overlapped leaf quadrants) or leaves it;
-a quadrant that the footprint covers wholly gets its energy as one sum, which holds for the
-quadrant's whole subtree (spread uniformly over it: `refine.push_down`, before the build),
-so the walk enters only the nodes the footprint's border crosses. Spatial ``box`` first descends to the deepest node
-that contains the whole footprint and walks its subtree the same way; one step visits a
-node (splatting into it if it is an overlapped leaf) or climbs one level, and a step that
-reaches a leaf runs the directional filter for the whole batch (masked), so ``box``/``box``
-costs about the product. Each loop runs for the largest step count of its lanes, each step
-O(lanes) work; a footprint overlaps at most the nodes of its tree, so the walks always end.
+down, parent pointers up), a ``lax.while_loop`` over ``WALK_LANES`` lanes fed from a queue
+of such cells that the whole splat fills (a lane whose walk ends takes its next cell). A
+walk step enters a node (splatting at once into all its overlapped leaf quadrants) or leaves
+it; a quadrant that the footprint covers wholly gets its energy as one sum, which holds for
+the quadrant's whole subtree (spread uniformly over it: `refine.push_down`, before the
+build), so the walk enters only the nodes the footprint's border crosses. Spatial ``box``
+first descends to the deepest node that contains the whole footprint and walks its subtree
+the same way; one step visits a node (splatting into it if it is an overlapped leaf) or
+climbs one level, and a step that reaches a leaf runs the directional filter for the whole
+batch (masked), so ``box``/``box`` costs about the product. Each loop runs for the largest
+step count of its lanes, each step O(lanes) work; a footprint overlaps at most the nodes of
+its tree, so the walks always end.
 The valid records are packed once, those carrying energy first, and splatted ``CHUNK`` at a
 time, weight and energy together; a chunk (or a spatial walk step) without energy skips the
 directional filter, so records of paths that found no light cost a leaf lookup (none when
