@@ -10,7 +10,11 @@ and Var ref is estimated per pixel from the spread of the reference's 1024-spp c
 beside it as ...-variance.exr). The header of each table gives that share (the reference's
 own relMSE): the raw figure would add it to every method's and so pull ratios towards 1.
 For each spp budget every method (--methods, default all) renders at equal spp; PT also
-renders for the time the last method (`improved` by default) took (equal time). Prints one
+renders for the time the last method (`improved` by default) took (equal time), and so does
+that method, given those seconds as its budget (`--time`: iterations double while the next
+would leave at least twice its time, then the final one renders until the time is spent;
+with the spp budget the final iteration holds half the samples, with the time budget half
+the time or more, and its samples cost less than a learning iteration's). Prints one
 table per scene, with guided cost per sample relative to PT. Times are render seconds;
 compilation is timed apart (last column) for every method alike. "relMSE·s vs PT" is the inverse
 efficiency (MSE ∝ 1/time for unbiased estimators): below 1 beats PT at equal time.
@@ -105,6 +109,11 @@ def main():
             print(f"{spp:>6} {'pt, equal time':<22}{pt_t:>12.4g}{pt_stats['render_seconds']:>10.2f}"
                   f"   {label}/pt at equal time {err / pt_t:.2f}; cost per sample "
                   f"{seconds / spp / (pt_stats['render_seconds'] / pt_stats['spp']):.2f}x PT")
+            timed = render_ppg(scene, params, seconds=seconds, nee=nee)
+            err_t = rel_mse(timed.image, ref, ref_variance)
+            print(f"{spp:>6} {label + ', time budget':<22}{err_t:>12.4g}{timed.stats['render_seconds']:>10.2f}"
+                  f"   {label}/pt at equal time, both with a time budget {err_t / pt_t:.2f}; "
+                  f"{timed.stats['spp']} spp, the final iteration {timed.stats['iterations'][-1]['spp']}")
 
 
 if __name__ == "__main__":
