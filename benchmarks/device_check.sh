@@ -16,8 +16,9 @@
 #   2. benchmarks/sdtree.py: samples + pdfs and records per second against Cornell-box ray
 #      casts per second (issue 3: record and sample cost per vertex below one ray cast);
 #   3. benchmarks/guiding.py on the easy box, `improved` against PT at 256, 1024 and 4096 spp
-#      (issue 4: within 1.2x of PT's relMSE at equal time; cost per sample), row by row, so
-#      that the budgets done before the time limit are there.
+#      (issue 4: within 1.2x of PT's relMSE at equal time, with the spp budget and with a
+#      time budget; cost per sample), row by row, so that the budgets done before the time
+#      limit are there.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 log=${OUT:-/tmp}/device_check.log

@@ -388,7 +388,8 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
         tree, queue = carry
         at = _lanes(order, c, size)
         # once: in a kernel with the gathers, XLA on CPU would run their consumers as scalar code
-        x_c, w_c, e_c, weight_c = vecmath.once(lambda at: [vecmath.take(a, at) for a in (x, w, energy, weight)], at)
+        x_c, w_c, e_c, weight_c = vecmath.once(
+            lambda at: [vecmath.take(a, at) for a in (x, w, energy, weight)], at)
         p = to_cube(tree, jnp.where(active[None, :], x_c, 0.0))
         # once: XLA would map the directions again inside each consumer of uv
         uv = vecmath.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), w_c)
