@@ -70,7 +70,7 @@ PLANE = """<scene version="3.0.0">
     <bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf>
   </shape>
   <shape type="rectangle">
-    <transform name="to_world"><scale x="{hx}" y="{hz}" z="1"/><rotate x="1" angle="90"/>
+    <transform name="to_world"><scale x="{sx}" y="{hz}" z="1"/><rotate x="1" angle="90"/>
       <translate y="{h}"/></transform>
     <emitter type="area"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>
   </shape>
@@ -93,8 +93,9 @@ def rectangle_form_factor(x, z, hx, hz, h):
             + f(-hx - x, -hz - z, h))
 
 
-def camera_floor_points(origin, fov_deg, res, sub=8):
-    """Floor (y = 0) points seen through each of ``sub²`` positions in every pixel."""
+def camera_floor_points(origin, fov_deg, res, sub=8, above=None):
+    """Floor (y = 0) points seen through each of ``sub²`` positions in every pixel, and where
+    the ray to it crosses the plane y = ``above`` on its way (when ``above`` is given)."""
     origin = np.asarray(origin, np.float64)
     forward = -origin / np.linalg.norm(origin)
     left = np.cross([0.0, 1.0, 0.0], forward)
@@ -106,19 +107,32 @@ def camera_floor_points(origin, fov_deg, res, sub=8):
     d = (-(2 * sx - 1) * t)[..., None] * left + (-(2 * sy - 1) * t)[..., None] * up + forward
     s = -origin[1] / d[..., 1]
     p = origin + s[..., None] * d
-    return p[..., 0].reshape(res, sub, res, sub), p[..., 2].reshape(res, sub, res, sub)
+    floor = p[..., 0].reshape(res, sub, res, sub), p[..., 2].reshape(res, sub, res, sub)
+    if above is None:
+        return floor
+    q = origin + ((above - origin[1]) / d[..., 1])[..., None] * d
+    return floor, (q[..., 0].reshape(res, sub, res, sub), q[..., 2].reshape(res, sub, res, sub))
+
+
+# (height, mirrored): a light facing down from high up; the same light mirrored by a negative
+# x scale (which turns its winding but, as in Mitsuba 3, not the side it emits from); a light
+# just above the floor, whose shadow rays are short and, near its edges, grazing
+LIGHTS = [(1.0, False), (1.0, True), (0.1, False)]
 
 
 @pytest.mark.parametrize("nee", ["always", "never"])
-def test_plane_under_rectangular_light(tmp_path, nee):
-    rho, le, h, hx, hz = 0.8, 4.0, 1.0, 0.5, 0.3
+@pytest.mark.parametrize("h,mirrored", LIGHTS)
+def test_plane_under_rectangular_light(tmp_path, nee, h, mirrored):
+    rho, le, hx, hz = 0.8, 4.0, 0.5, 0.3
     cam, fov, res = (0.0, 0.7, 1.4), 40.0, 16
-    scene = load(PLANE.format(fov=fov, cam=", ".join(map(str, cam)), res=res, rho=rho, hx=hx,
-                              hz=hz, h=h, le=le), tmp_path)
-    # L = ρ/π · E = ρ/π · π Le F = ρ Le F, averaged over each pixel's footprint
-    x, z = camera_floor_points(cam, fov, res)
-    expected = (rho * le * rectangle_form_factor(x, z, hx, hz, h)).mean(axis=(1, 3))
-    spp = 256 if nee == "always" else 2048
+    scene = load(PLANE.format(fov=fov, cam=", ".join(map(str, cam)), res=res, rho=rho,
+                              sx=-hx if mirrored else hx, hz=hz, h=h, le=le), tmp_path)
+    # L = ρ/π · E = ρ/π · π Le F = ρ Le F, averaged over each pixel's footprint; where the
+    # camera sees the light's back (black: an emitter without a BSDF reflects nothing), 0
+    (x, z), (lx, lz) = camera_floor_points(cam, fov, res, sub=32, above=h)
+    hidden = (np.abs(lx) < hx) & (np.abs(lz) < hz)
+    expected = np.where(hidden, 0.0, rho * le * rectangle_form_factor(x, z, hx, hz, h)).mean(axis=(1, 3))
+    spp = (256 if nee == "always" else 2048) * (4 if h < 1 else 1)   # near: brighter, noisier
     image, var, _ = render_with_variance(scene, spp, nee=nee, seed=1)
     lum, lum_var = image.mean(axis=2), var.mean(axis=2)
     assert np.allclose(image[..., 0], image[..., 2])

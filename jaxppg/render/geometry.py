@@ -48,3 +48,16 @@ def spawn(p, ng, direction):
     scale = (1.0 + vecmath.max3(jnp.abs(p))) * (2.0 ** -16)
     side = jnp.where(vecmath.dot(ng, direction) >= 0, 1.0, -1.0)
     return p + (side * scale) * ng
+
+
+def shadow_ray(p, ng, direction, target, distance, epsilon):
+    """Origin, direction and ``tmax`` of the ray from ``p`` (pushed off by `spawn`) to the
+    point ``target`` at ``distance`` along ``direction``; aimed from the pushed origin so that
+    it reaches ``target`` at its full length, and stopped ``epsilon`` (relative) short of it,
+    as Mitsuba's ``spawn_ray_to``. ``distance = inf`` (an environment) keeps ``direction``."""
+    origin = spawn(p, ng, direction)
+    finite = jnp.isfinite(distance)
+    to_target = jnp.where(finite, target - origin, direction)
+    length = jnp.sqrt(vecmath.dot(to_target, to_target))
+    aimed = to_target / jnp.where(length > 0, length, 1.0)
+    return origin, aimed, jnp.where(finite, length * (1.0 - epsilon), jnp.inf)

@@ -5,6 +5,12 @@ Next-event estimation picks one emitter with probability proportional to its pow
 the scene's bounding sphere, the flux it sends into that sphere), then a point uniformly on
 the triangle or a direction uniformly on the sphere. Densities are in solid angle at the
 shading point: for a triangle, ``pmf / area · d² / |cos θ_light|``.
+
+As in Mitsuba 3, an area light's side and ``cos θ_light`` are those of its *shading* normal
+at the emitting point (``PositionSample3f.n``: a rectangle's transformed +z, a mesh's
+interpolated vertex normal, the face normal of a mesh without normals), both when NEE samples
+the point and when a ray hits it, so a mirroring ``to_world`` (which turns the winding, hence
+the geometric normal, but not the shading normal) leaves the light facing the same way.
 """
 from typing import NamedTuple
 
@@ -30,6 +36,7 @@ class Lights(NamedTuple):
 class EmitterSample(NamedTuple):
     direction: jnp.ndarray   # [3, N] unit, from the shading point towards the emitter
     distance: jnp.ndarray    # [N] to the sampled point (inf for the environment)
+    point: jnp.ndarray       # [3, N] the sampled point on the emitter (unused for the environment)
     radiance: jnp.ndarray    # [3, N] emitted radiance towards the shading point (0 if back-facing)
     pdf: jnp.ndarray         # [N] solid-angle density including the emitter choice (0 if invalid)
 
@@ -87,7 +94,7 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point) -> EmitterSample:
     dist2 = vecmath.dot(to_light, to_light)
     dist = jnp.sqrt(dist2)
     d_tri = to_light / jnp.where(dist > 0, dist, 1.0)
-    cos_light = -vecmath.dot(emitter(tris.ng), d_tri)
+    cos_light = -vecmath.dot(_emitter_normal(tris, emitter, b1, b2), d_tri)
     pmf_per_area = emitter(lights.pmf_per_area)
     pdf_tri = pmf_per_area * dist2 / jnp.where(jnp.abs(cos_light) > 0, jnp.abs(cos_light), 1.0)
     emits = (cos_light > 0) & (dist > 0) & (pmf_per_area > 0)
@@ -99,9 +106,22 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point) -> EmitterSample:
     pdf_env = lights.env_pmf / (4.0 * jnp.pi)
     le_env = jnp.broadcast_to(lights.env_radiance[:, None], (3, n))
     return EmitterSample(direction=jnp.where(choose_env, d_env, d_tri),
-                         distance=jnp.where(choose_env, jnp.inf, dist),
+                         distance=jnp.where(choose_env, jnp.inf, dist), point=q,
                          radiance=jnp.where(choose_env, le_env, le_tri),
                          pdf=jnp.where(choose_env, pdf_env, pdf_tri))
+
+
+def _emitter_normal(tris, emitter, b1, b2):
+    """Shading normal at barycentrics ``(b1, b2)`` of the sampled emitter triangles:
+    normalize(b0 n0 + b1 n1 + b2 n2), the face normal where that is zero or the scene is flat."""
+    ng = emitter(tris.ng)
+
+    def interpolated(b1, b2, ng):
+        n = (1.0 - b1 - b2) * emitter(tris.n0) + b1 * emitter(tris.n1) + b2 * emitter(tris.n2)
+        n = vecmath.normalize(n)
+        return jnp.where(vecmath.dot(n, n) > 0, n, ng)
+
+    return jax.lax.cond(tris.flat, lambda b1, b2, ng: ng, interpolated, b1, b2, ng)
 
 
 def _at_emitters(lights: Lights, table, prim):
@@ -124,7 +144,7 @@ def hit_emission(lights: Lights, tris, surface, direction):
 
 def hit_emitter_pdf(lights: Lights, surface, direction, distance):
     """Solid-angle density with which NEE would have sampled the hit point (for MIS)."""
-    cos_light = jnp.abs(vecmath.dot(surface.ng, direction))
+    cos_light = jnp.abs(vecmath.dot(surface.ns, direction))
     pdf = (_at_emitters(lights, lights.pmf_per_area, surface.prim) * distance ** 2
            / jnp.where(cos_light > 0, cos_light, 1.0))
     return jnp.where(surface.valid & (cos_light > 0), pdf, 0.0)

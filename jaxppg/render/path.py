@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from .. import accel, vecmath
 from ..guiding import mixture, records
 from . import bsdf, lights
-from .geometry import spawn, surface_at
+from .geometry import shadow_ray, spawn, surface_at
 
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
 # (survival ≤ 0.99 per bounce: 0.99^4096 ≈ 1e-18).
@@ -182,9 +182,10 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         if guide is not None:
             p_dir = mixture.mis_pdf(guide, g, leaf, p_dir, em.direction)
         usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
-        shadow_origin = spawn(s.p, s.ng, em.direction)
-        tmax = jnp.where(usable, em.distance * (1.0 - SHADOW_EPSILON), 0.0)
-        visible = usable & ~accel.occluded(scene.accel, shadow_origin, em.direction, tmax)
+        shadow_origin, shadow_direction, tmax = shadow_ray(s.p, s.ng, em.direction, em.point,
+                                                           em.distance, SHADOW_EPSILON)
+        visible = usable & ~accel.occluded(scene.accel, shadow_origin, shadow_direction,
+                                           jnp.where(usable, tmax, 0.0))
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
         direct = shared(_direct, visible, state.throughput, f, em.radiance,
                         vecmath.once(_light_weight, em.pdf, p_dir))
