@@ -27,23 +27,21 @@ FURNACE = """<scene version="3.0.0">
 ALBEDO, LE = 0.6, 0.5
 
 
-def furnace_radiance(max_depth, hide_emitters=False):
-    """L = Le Σ_{k=k0}^{D-1} a^k: the k-th term is light reflected k times (k0 = 1 when the
-    directly seen emission is hidden); D = ∞ gives Le / (1 - a)."""
-    first = 1 if hide_emitters else 0
+def furnace_radiance(max_depth):
+    """L = Le Σ_{k=0}^{D-1} a^k: the k-th term is light reflected k times; D = ∞ gives
+    Le / (1 - a)."""
     if max_depth < 0:
-        return LE * ALBEDO ** first / (1 - ALBEDO)
-    return LE * sum(ALBEDO ** k for k in range(first, max_depth))
+        return LE / (1 - ALBEDO)
+    return LE * sum(ALBEDO ** k for k in range(max_depth))
 
 
 @pytest.mark.parametrize("nee", ["always", "never"])
-@pytest.mark.parametrize("max_depth,hide", [(-1, False), (1, False), (3, False), (4, True)])
-def test_white_furnace(tmp_path, nee, max_depth, hide):
-    scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, max_depth=str(max_depth),
-                 hide=str(hide).lower())
+@pytest.mark.parametrize("max_depth", [-1, 1, 3, 4])
+def test_white_furnace(tmp_path, nee, max_depth):
+    scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, max_depth=str(max_depth))
     spp = 64
     image, var, _ = render_with_variance(scene, spp, nee=nee, seed=3)
-    expected = furnace_radiance(max_depth, hide)
+    expected = furnace_radiance(max_depth)
     assert np.all(np.isfinite(image))
     # the whole image's mean: one z-test with the pooled variance
     z_mean = z_scores(image.mean(), var.sum() / image.size ** 2, expected)
@@ -55,6 +53,14 @@ def test_white_furnace(tmp_path, nee, max_depth, hide):
     assert np.max(np.abs(z)) < bonferroni_z(z.size), (blocks.min(), blocks.max(), expected)
     # the bound must be tight enough to see a 2% error (a lost cosine or pdf factor is far more)
     assert np.sqrt(var.sum()) / image.size < 0.02 * expected / 5
+
+
+def test_hidden_emitters_let_camera_rays_through(tmp_path):
+    """With ``hide_emitters`` camera rays pass through area lights (Mitsuba 3): inside the
+    furnace, whose walls are lights, they see nothing behind them."""
+    scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, hide="true")
+    image, _, _ = render_with_variance(scene, 4, nee="always", seed=3)
+    assert not np.any(image)
 
 
 PLANE = """<scene version="3.0.0">

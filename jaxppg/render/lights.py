@@ -136,6 +136,11 @@ def _at_emitters(lights: Lights, table, prim):
     return value
 
 
+def is_emitter(lights: Lights, tris, prim):
+    """Whether triangles ``prim [N]`` belong to an area light (emit on either side)."""
+    return vecmath.max3(_at_emitters(lights, tris.radiance, prim)) > 0
+
+
 def hit_emission(lights: Lights, tris, surface, direction):
     """Radiance emitted by the hit surfaces back along ``-direction`` (one-sided: towards +ns)."""
     front = vecmath.dot(surface.ns, direction) < 0

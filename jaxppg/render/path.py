@@ -6,7 +6,9 @@ heuristic when NEE is on), next-event estimation with one shadow ray, direction 
 and Russian roulette from depth ``rr_depth`` on.
 
 Depth semantics are Mitsuba 3's: ``max_depth`` counts path segments, so 1 renders only
-directly visible emitters, 2 adds direct illumination, -1 is unbounded.
+directly visible emitters, 2 adds direct illumination, -1 is unbounded. ``hide_emitters``
+hides what camera rays see directly, also as in Mitsuba 3: the environment is black to them,
+and area lights are transparent to them (they go on to what lies behind).
 
 With a ``guide`` (`jaxppg.guiding.mixture.Guide`) the continuation direction comes from the
 BSDF/SD-tree mixture, NEE is weighted against p_final, Russian roulette follows the PPG
@@ -284,6 +286,28 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     return _compact(state._replace(depth=state.depth + 1, tally=tally, records=rec, **new))
 
 
+# camera rays pass through at most this many area-light surfaces with hide_emitters
+MAX_SKIPPED_EMITTERS = 64
+
+
+def _past_emitters(scene, origin, direction):
+    """Camera-ray origins moved past the area lights they hit first (``hide_emitters``: as
+    in Mitsuba 3, directly visible area lights are skipped, so the camera sees what lies
+    behind them). Each pass intersects the rays that still start in front of a light and
+    restarts them just behind it, until none does."""
+    def step(carry):
+        count, o, pending = carry
+        hit = accel.intersect(scene.accel, o, direction, jnp.where(pending, jnp.inf, 0.0))
+        s = surface_at(scene.tris, hit)
+        pending = pending & s.valid & lights.is_emitter(scene.lights, scene.tris, s.prim)
+        return count + 1, jnp.where(pending, spawn(s.p, s.ng, direction), o), pending
+
+    pending = jnp.ones(origin.shape[1:], bool)
+    carry = (jnp.asarray(0, jnp.int32), origin, pending)
+    carry = jax.lax.while_loop(lambda c: jnp.any(c[2]) & (c[0] < MAX_SKIPPED_EMITTERS), step, carry)
+    return carry[1]
+
+
 def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None):
     """Radiance ``[3, N]`` arriving along the rays ``(origin, direction)``, the batch's
     `Tally`, and (with a guide and ``settings.record_vertices > 0``) the vertex records.
@@ -294,6 +318,8 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     (may be traced) only the first ``live`` rays are traced; the others return 0.
     """
     n = origin.shape[1]
+    if settings.hide_emitters:
+        origin = _past_emitters(scene, origin, direction)
     limit = UNBOUNDED_DEPTH if settings.max_depth < 0 else settings.max_depth
     keep = _keeps_records(settings, guide)
     chunked = n > CHUNK
