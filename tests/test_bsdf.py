@@ -62,6 +62,29 @@ SPECS = [
                                                 "ext_ior": 1.33}, None),
 ]
 SPEC_IDS = [s[0] for s in SPECS]
+
+
+def _random_specs(seed, count):
+    """Rough BSDFs with random parameters (the ranges of `random_scenes`), for the
+    comparisons with Mitsuba's numbers beyond the hand-picked ones above."""
+    rng = np.random.default_rng(seed)
+    specs = []
+    for i in range(count):
+        kind = ("roughconductor", "roughdielectric", "twosided")[i % 3]
+        if kind == "roughdielectric":
+            props = {**GGX, "alpha": round(float(rng.uniform(0.05, 0.6)), 3),
+                     "int_ior": round(float(rng.uniform(1.1, 2.0)), 3),
+                     "ext_ior": round(float(rng.uniform(1.0, 1.5)), 3)}
+        else:
+            props = {**GGX, "alpha": round(float(rng.uniform(0.05, 0.8)), 3),
+                     "eta": tuple(np.round(rng.uniform(0.2, 2.5, 3), 3)),
+                     "k": tuple(np.round(rng.uniform(0.5, 4.5, 3), 3))}
+        spec = (kind, props, None) if kind != "twosided" else ("twosided", {}, ("roughconductor", props))
+        specs.append((f"random{i}_{kind}",) + spec)
+    return specs
+
+
+RANDOM_SPECS = _random_specs(11, 6)
 ALL_SPECS = SPECS + [(t + "_1e-4", t, {**GGX, "alpha": 1e-4}, None)
                      for t in ("roughconductor", "roughdielectric")]
 DELTA = {"twosided_conductor", "conductor_mirror", "conductor_etak", "dielectric_default", "dielectric_water",
@@ -188,7 +211,7 @@ def _close(ours, ref, rtol=2e-4, scale_atol=1e-6):
                           else bad)
 
 
-@pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
+@pytest.mark.parametrize("spec", SPECS + RANDOM_SPECS, ids=SPEC_IDS + [s[0] for s in RANDOM_SPECS])
 def test_eval_and_pdf_match_mitsuba(spec):
     wi, wo = _direction_pairs()
     n = wi.shape[1]
@@ -215,7 +238,7 @@ def test_eval_and_pdf_match_mitsuba(spec):
     assert bad_p.size == 0, (wi[:, bad_p[0]], wo[:, bad_p[0]], p[bad_p[0]], p_ref[bad_p[0]])
 
 
-@pytest.mark.parametrize("spec", SPECS, ids=SPEC_IDS)
+@pytest.mark.parametrize("spec", SPECS + RANDOM_SPECS, ids=SPEC_IDS + [s[0] for s in RANDOM_SPECS])
 def test_sample_matches_mitsuba(spec):
     """Non-delta: at Mitsuba's sampled directions our pdf equals its pdf and our f cos / pdf
     its weight. Delta: the same uniforms give the same direction, weight and probability."""

@@ -217,7 +217,8 @@ def parse_transform(node, ctx):
                 raise ctx.error(op, "the rotation axis is zero")
             if abs(np.linalg.norm(axis) - 1) > 1e-4:
                 ctx.warn(op, f"rotation axis {axis} is not unit length; like Mitsuba 3 it is "
-                             "used as given, which also scales")
+                             "used as given, which also scales (and Mitsuba 3 then turns "
+                             "normals as if it did not, jaxppg by the true inverse transpose)")
             step = transform.rotate(axis, parse_float(op.attrs["angle"], op, ctx, "angle"))
         elif op.tag == "matrix":
             check(op, {"value"})
