@@ -135,6 +135,23 @@ def guided_mode(seed):
     return modes[seed % len(modes)]
 
 
+def _disagreement(path, reference, integrator, nee, preset="improved"):
+    """None where jaxppg's render agrees with the Mitsuba ``reference``, else why not.
+
+    A render that disagrees is rendered again with 4× the samples and another seed, and
+    only a second disagreement counts: a heavy-tailed estimate (a small light found by BSDF
+    sampling alone) often lacks its rare bright samples and then underestimates both its
+    mean and its variance, where a real bias only grows more significant with more samples.
+    """
+    first = check_render(path, integrator, nee=nee, preset=preset, reference=reference)
+    if first.ok:
+        return None
+    spp = 4 * (PATH_SPP if integrator == "path" else GUIDED_SPP)
+    second = check_render(path, integrator, nee=nee, preset=preset, reference=reference,
+                          spp=spp, seed=1)
+    return None if second.ok else f"{first}; at {spp} spp, seed 1: {second}"
+
+
 def check_seed(seed, folder, guided=False, rays=True):
     """Every comparison of random scene ``seed``; returns a list of disagreement messages."""
     path = random_scene(seed).write(folder)
@@ -142,15 +159,15 @@ def check_seed(seed, folder, guided=False, rays=True):
     if rays:
         messages += [f"rays: {m}" for m in check_rays(path, seed=seed)]
     reference = mitsuba_render(path, MITSUBA_SPP)
-    for nee in ("always", "never"):
-        result = check_render(path, nee=nee, reference=reference)
-        if not result.ok:
-            messages.append(f"path nee={nee}: {result}")
+    runs = [("path", nee, "improved") for nee in ("always", "never")]
     if guided:
         preset, nee = guided_mode(seed)
-        result = check_render(path, "ppg", nee=nee, preset=preset, reference=reference)
-        if not result.ok:
-            messages.append(f"ppg {preset} nee={nee}: {result}")
+        runs.append(("ppg", nee, preset))
+    for integrator, nee, preset in runs:
+        message = _disagreement(path, reference, integrator, nee, preset)
+        if message:
+            name = "path" if integrator == "path" else f"ppg {preset}"
+            messages.append(f"{name} nee={nee}: {message}")
     return messages
 
 

@@ -50,7 +50,8 @@ def load(xml_text, tmp_path, name="scene.xml", **defaults):
 
 class Agreement(NamedTuple):
     """Outcome of `agreement`: the worst block z-score against its Bonferroni bound, and the
-    image mean's z-score against ``MEAN_Z`` (with the ratio and relative standard error)."""
+    worst channel's image-mean z-score against ``MEAN_Z`` (with the ratio of the image means
+    and the relative standard error of their difference)."""
     ok: bool
     block_z: float
     block_bound: float
@@ -62,20 +63,24 @@ class Agreement(NamedTuple):
     def __str__(self):
         return (f"worst block z {self.block_z:.1f} (bound {self.block_bound:.1f}) at "
                 f"{self.worst_block}, image mean ratio {self.mean_ratio:.4f} "
-                f"(z {self.mean_z:.1f}, se {self.se_relative:.2%})")
+                f"(worst channel z {self.mean_z:.1f}, se {self.se_relative:.2%})")
 
 
 MEAN_Z = 4.5
 
 
 def agreement(ours, var_ours, ref, var_ref, block=8, floor=1e-3):
-    """Block means (``block × block`` pixels, per channel) and the image mean of two renders.
+    """Block means (``block × block`` pixels, per channel) and the image means (per channel)
+    of two renders ``[H, W, 3]`` with the variances of their pixel means.
 
-    The z-scores use both renders' variances of the mean. A block that no sample of a rare,
-    bright path reached has a sample variance of zero however far its mean is from the truth,
-    so each block's standard deviation is at least ``floor`` times the reference's image mean:
-    a block that dark counts as agreeing when within that absolute difference. The image mean
-    test needs no floor (every pixel's samples go into it).
+    The z-scores use both renders' variances, channel by channel: a pixel's channels are
+    correlated (a white light's samples are equal in all three), so their variances do not
+    add. A block that no sample of a rare, bright path reached has a sample variance of zero
+    however far its mean is from the truth, so each block's standard deviation is at least
+    ``floor`` times the reference's image mean: a block that dark counts as agreeing when
+    within that absolute difference. ``se_relative`` bounds the standard error of the
+    difference of the image means (all channels) relative to the reference's, taking the
+    channels as fully correlated.
     """
     a, va = block_means(ours, var_ours, block)
     b, vb = block_means(ref, var_ref, block)
@@ -83,11 +88,13 @@ def agreement(ours, var_ours, ref, var_ref, block=8, floor=1e-3):
     z = z_scores(a, va + (floor * level) ** 2, b, vb)
     bound = bonferroni_z(z.size)
     worst = np.unravel_index(int(np.argmax(np.abs(z))), z.shape)
-    se = float(np.sqrt(np.sum(var_ours) + np.sum(var_ref)) / np.size(ref))
-    diff = float(np.mean(ours) - level)
-    mean_z = diff / se if se > 0 else (0.0 if diff == 0 else np.inf)
+    pixels = ours.shape[0] * ours.shape[1]
+    se = np.sqrt(np.sum(var_ours, axis=(0, 1)) + np.sum(var_ref, axis=(0, 1))) / pixels
+    channel_z = z_scores(np.mean(ours, axis=(0, 1)), se ** 2, np.mean(ref, axis=(0, 1)))
+    mean_z = float(channel_z[np.argmax(np.abs(channel_z))])
+    diff = float(np.mean(ours)) - level
     ratio = float(np.mean(ours)) / level if level > 0 else (1.0 if diff == 0 else np.inf)
     ok = bool(np.all(np.isfinite(ours)) and np.abs(z[worst]) < bound and abs(mean_z) < MEAN_Z)
-    return Agreement(ok=ok, block_z=float(z[worst]), block_bound=bound, mean_z=float(mean_z),
-                     mean_ratio=ratio, se_relative=se / level if level > 0 else 0.0,
+    return Agreement(ok=ok, block_z=float(z[worst]), block_bound=bound, mean_z=mean_z,
+                     mean_ratio=ratio, se_relative=float(np.mean(se)) / level if level > 0 else 0.0,
                      worst_block=tuple(int(i) for i in worst))

@@ -9,7 +9,8 @@
 - Per-ray quantities against Mitsuba 3's Python API on random scenes (`differential.check_rays`).
 
 Every comparison's tolerance comes from both renders' variances (`estimates.agreement`); the
-image mean's standard error must be small enough that a 2 % error is 5 of them.
+image mean's standard error must be small enough that a 3 % error is 5 of them (the errors
+these scenes once had were 9–78 %).
 """
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from mitsuba_reference import mitsuba_render
 from random_scenes import random_scene
 
 HERE = Path(__file__).resolve().parent / "scenes"
-DETECTABLE = 0.02
+DETECTABLE = 0.03
 
 
 def light_facing_up(folder):
@@ -45,9 +46,9 @@ REGRESSIONS = {
     "random-room-2": (lambda folder: HERE / "random-room-2.xml", {"res": "32"}),
 }
 # (integrator, preset, nee): spp; the fast ones run by default, on every regression scene
-MODES = {("path", None, "always"): 1024, ("path", None, "never"): 2048,
-         ("ppg", "improved", "never"): 2048, ("ppg", "improved", "always"): 1024,
-         ("ppg", "improved", "kickstart"): 1024, ("ppg", "paper", "always"): 1024}
+MODES = {("path", None, "always"): 1024, ("path", None, "never"): 4096,
+         ("ppg", "improved", "never"): 4096, ("ppg", "improved", "always"): 2048,
+         ("ppg", "improved", "kickstart"): 2048, ("ppg", "paper", "always"): 2048}
 FAST = {("light-facing-up", ("path", None, "always")), ("mirrored-emitter", ("path", None, "always")),
         ("random-room-1", ("path", None, "always"))}
 
@@ -64,7 +65,7 @@ def test_regression_scene_matches_mitsuba(tmp_path, name, mode):
     reference = mitsuba_render(path, max(MITSUBA_SPP, 2 * spp), **defaults)
     result = check_render(path, integrator, nee=nee, preset=preset or "improved", spp=spp,
                           reference=reference, defaults=defaults)
-    assert result.se_relative < DETECTABLE / 5, f"too few samples to see a 2 % error: {result}"
+    assert result.se_relative < DETECTABLE / 5, f"too few samples to see a {DETECTABLE:.0%} error: {result}"
     assert result.ok, str(result)
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import jaxppg
-from estimates import block_means, bonferroni_z, z_scores
+from estimates import agreement
 from jaxppg.errors import JaxppgError
 from jaxppg.guiding import parameters, schedule
 from jaxppg.guiding.integrator import _trace_guided, render_ppg
@@ -87,26 +87,20 @@ def guided(name, spp, nee="never", preset="improved", res=32, seed=0, **override
 
 
 def assert_matches_mitsuba(result, name, spp_ref, res=32, detectable=0.02):
-    """Blocks and image mean agree with Mitsuba 3 within bounds from both renders' variance,
-    with enough samples that an image-mean error of ``detectable`` is 5 standard errors."""
+    """Blocks and image mean agree with Mitsuba 3 within bounds from both renders' variance
+    (`estimates.agreement`), with enough samples that an image-mean error of ``detectable``
+    is 5 standard errors."""
     ref, var_ref = mitsuba_render(SCENES / f"{name}.xml", spp_ref, res=res,
                                   **AGREEMENT_DEFAULTS.get(name, {}))
-    assert np.all(np.isfinite(result.image))
-    a, va = block_means(result.image, result.variance, 8)
-    b, vb = block_means(ref, var_ref, 8)
-    z = z_scores(a, va, b, vb)
-    assert np.max(np.abs(z)) < bonferroni_z(z.size), np.round(z, 1)
-    se = np.sqrt(result.variance.sum() + var_ref.sum()) / ref.size
-    assert se < detectable / 5 * ref.mean(), \
-        f"too few samples to see a {detectable:.0%} error: se {se / ref.mean():.4f}"
-    z_mean = (result.image.mean() - ref.mean()) / se
-    assert abs(z_mean) < 4.5, (result.image.mean(), ref.mean(), se)
+    check = agreement(result.image, result.variance, ref, var_ref)
+    assert check.se_relative < detectable / 5, f"too few samples to see a {detectable:.0%} error: {check}"
+    assert check.ok, str(check)
 
 
 @pytest.mark.parametrize("preset,nee", [("improved", "never"), ("paper", "always")])
 def test_guided_cornell_box_matches_mitsuba(preset, nee):
-    result = guided("cornell-box", 256, nee=nee, preset=preset)
-    assert sum(it["spp"] for it in result.stats["iterations"]) == 256
+    result = guided("cornell-box", 384, nee=nee, preset=preset)
+    assert sum(it["spp"] for it in result.stats["iterations"]) == 384
     assert_matches_mitsuba(result, "cornell-box", 1024, detectable=0.05)
 
 

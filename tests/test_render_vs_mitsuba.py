@@ -2,22 +2,22 @@
 
 Per 8×8-pixel block and channel the two means must agree within a Bonferroni z bound from
 both renders' sample variances, and the image means within 1 % — with enough samples that
-the standard error of that difference is under 0.25 %, so a correct renderer passes the 1 %
+the standard error of that difference (its channels taken as fully correlated, as a pixel's
+are under a white light) is under 0.25 %, so a correct renderer passes the 1 %
 test by 4σ and a 2 % error cannot hide. The spp per scene and mode below are what that
 needs at 32×32; the expensive cases run with ``-m slow``.
 """
-import numpy as np
 import pytest
 
 import jaxppg
-from estimates import block_means, bonferroni_z, render_with_variance, z_scores
+from estimates import agreement, render_with_variance
 from mitsuba_reference import AGREEMENT_DEFAULTS, mitsuba_render
 
 SCENES = jaxppg.api.BUNDLED_SCENES
 RES = 32
 # (scene, nee): spp, slow
 CASES = {
-    ("cornell-box", "always"): (2048, False),
+    ("cornell-box", "always"): (3072, False),
     ("cornell-box", "never"): (4096, True),
     ("material-spheres", "always"): (1024, False),
     ("material-spheres", "never"): (2048, True),
@@ -35,15 +35,9 @@ def test_every_bundled_scene_has_cases():
 
 
 def assert_agrees(ours, var_ours, ref, var_ref):
-    assert np.all(np.isfinite(ours))
-    a, va = block_means(ours, var_ours, 8)
-    b, vb = block_means(ref, var_ref, 8)
-    z = z_scores(a, va, b, vb)
-    assert np.max(np.abs(z)) < bonferroni_z(z.size), np.round(z, 1)
-    mean_ours, mean_ref = ours.mean(), ref.mean()
-    se = np.sqrt(var_ours.sum() + var_ref.sum()) / ours.size
-    assert se < 0.0025 * mean_ref, f"too few samples for the 1 % test: se {se / mean_ref:.4f}"
-    assert abs(mean_ours / mean_ref - 1) < 0.01, (mean_ours, mean_ref)
+    check = agreement(ours, var_ours, ref, var_ref)
+    assert check.se_relative < 0.0025, f"too few samples for the 1 % test: {check}"
+    assert check.ok and abs(check.mean_ratio - 1) < 0.01, str(check)
 
 
 @pytest.mark.parametrize("name,nee", [pytest.param(*case, marks=[pytest.mark.slow] if slow else [])

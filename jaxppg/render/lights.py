@@ -148,8 +148,9 @@ def hit_emission(lights: Lights, tris, surface, direction):
 
 
 def hit_emitter_pdf(lights: Lights, surface, direction, distance):
-    """Solid-angle density with which NEE would have sampled the hit point (for MIS)."""
-    cos_light = jnp.abs(vecmath.dot(surface.ns, direction))
+    """Solid-angle density with which NEE would have sampled the hit point (for MIS); 0 on
+    a light's back, which NEE never samples (as Mitsuba's ``pdf_direction``)."""
+    cos_light = -vecmath.dot(surface.ns, direction)
     pdf = (_at_emitters(lights, lights.pmf_per_area, surface.prim) * distance ** 2
            / jnp.where(cos_light > 0, cos_light, 1.0))
     return jnp.where(surface.valid & (cos_light > 0), pdf, 0.0)
