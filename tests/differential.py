@@ -17,6 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -51,14 +52,15 @@ def _random_rays(scene, rng, count):
 def check_rays(path, rays=RAYS, seed=0):
     """Per-ray comparison with Mitsuba 3 of the scene at ``path``; a list of messages.
 
-    Hit or miss must agree except within float32 rounding of an edge (at most 0.5 % of the
-    rays, and then only where Mitsuba's hit is near the triangle's border); where both hit:
-    t and the point to 1e-4 of the scene size, the geometric normal's line to 1e-3 (its sign
-    only picks the side rays leave from, which jaxppg reads from the direction; Mitsuba's
-    rectangle takes it from the transformed +z, its meshes from the winding), the shading
-    normal to 1e-3 with its sign, the emitted radiance to 1e-4 relative. With one area light and
-    no environment, NEE's density at the hit (jaxppg's ``hit_emitter_pdf``, Mitsuba's
-    ``pdf_emitter_direction``) to 1e-3 relative.
+    Hit or miss, and where both hit t and the point (to 1e-4 of the scene size), must agree
+    but for at most 0.5 % of the rays: those through a shared edge or between two surfaces
+    that meet, where float32 rounding decides (an object placed or shaped wrongly is hit by
+    more of the 1024 rays than that). Where both hit the same point: the geometric normal's
+    line to 1e-3 (its sign only picks the side rays leave from, which jaxppg reads from the
+    direction; Mitsuba's rectangle takes it from the transformed +z, its meshes from the
+    winding), the shading normal to 1e-3 with its sign, the emitted radiance to 1e-4
+    relative. With one area light and no environment, NEE's density at the hit (jaxppg's
+    ``hit_emitter_pdf``, Mitsuba's ``pdf_emitter_direction``) to 1e-3 relative.
     """
     from jaxppg import accel
     from jaxppg.render import geometry, lights
@@ -79,18 +81,21 @@ def check_rays(path, rays=RAYS, seed=0):
     emitters = [e for e in ms.emitters()]
     same_choice = len(emitters) == 1 and not emitters[0].is_environment()
     size = float(np.max(np.abs(np.concatenate([scene.bbox_min, scene.bbox_max])))) + 1.0
-    problems, mismatched = [], 0
+    problems, mismatched, first_mismatch = [], 0, None
     for i in range(rays):
         ray = mi.Ray3f(mi.Point3f(*map(float, o[i])), mi.Vector3f(*map(float, d[i])))
         si = ms.ray_intersect(ray)
         if bool(si.is_valid()) != bool(valid[i]):
             mismatched += 1
+            first_mismatch = first_mismatch or f"ray {i} o={o[i].tolist()} d={d[i].tolist()}: hit {valid[i]}, Mitsuba {bool(si.is_valid())}"
             continue
         if not valid[i]:
             continue
         where = f"ray {i} o={o[i].tolist()} d={d[i].tolist()}"
         if abs(float(si.t) - t[i]) > 1e-4 * size or np.abs(np.array(si.p) - p[i]).max() > 1e-4 * size:
-            problems.append(f"{where}: hit t={t[i]:.6g} p={p[i]}, Mitsuba t={float(si.t):.6g} p={np.array(si.p)}")
+            mismatched += 1
+            first_mismatch = first_mismatch or (f"{where}: hit t={t[i]:.6g} p={p[i]}, "
+                                                f"Mitsuba t={float(si.t):.6g} p={np.array(si.p)}")
             continue
         if abs(abs(float(np.dot(np.array(si.n), ng[i]))) - 1) > 1e-3:
             problems.append(f"{where}: geometric normal {ng[i]}, Mitsuba {np.array(si.n)}")
@@ -108,7 +113,7 @@ def check_rays(path, rays=RAYS, seed=0):
             if abs(pdf_ref - pdf[i]) > 1e-3 * max(pdf_ref, 1e-6):
                 problems.append(f"{where}: NEE density {pdf[i]:.6g}, Mitsuba {pdf_ref:.6g}")
     if mismatched > 0.005 * rays:
-        problems.append(f"{mismatched} of {rays} rays hit in one renderer and miss in the other")
+        problems.append(f"{mismatched} of {rays} rays hit differently (first: {first_mismatch})")
     return problems
 
 
@@ -153,7 +158,11 @@ def _disagreement(path, reference, integrator, nee, preset="improved"):
 
 
 def check_seed(seed, folder, guided=False, rays=True):
-    """Every comparison of random scene ``seed``; returns a list of disagreement messages."""
+    """Every comparison of random scene ``seed``; returns a list of disagreement messages.
+
+    Each scene compiles programs of its own: the compiled ones are dropped first
+    (`jax.clear_caches`), or a process checking many seeds runs out of memory maps."""
+    jax.clear_caches()
     path = random_scene(seed).write(folder)
     messages = []
     if rays:

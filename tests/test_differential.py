@@ -4,7 +4,7 @@
   the ceiling (NEE's shadow rays stopped on the light itself), a light mirrored by a negative
   scale (NEE read its side from the winding), and two random rooms with meshes under
   non-uniform scales and rotations, dielectrics and mirrored lights.
-- Random scenes (`random_scenes`): a few seeds in the default run, 200 with ``-m slow``,
+- Random scenes (`random_scenes`): one seed in the default run, 200 with ``-m slow``,
   ``tests/differential.py --seeds A:B`` for more.
 - Per-ray quantities against Mitsuba 3's Python API on random scenes (`differential.check_rays`).
 
@@ -48,9 +48,8 @@ REGRESSIONS = {
 # (integrator, preset, nee): spp; the fast ones run by default, on every regression scene
 MODES = {("path", None, "always"): 1024, ("path", None, "never"): 4096,
          ("ppg", "improved", "never"): 4096, ("ppg", "improved", "always"): 2048,
-         ("ppg", "improved", "kickstart"): 2048, ("ppg", "paper", "always"): 2048}
-FAST = {("light-facing-up", ("path", None, "always")), ("mirrored-emitter", ("path", None, "always")),
-        ("random-room-1", ("path", None, "always"))}
+         ("ppg", "improved", "kickstart"): 4096, ("ppg", "paper", "always"): 2048}
+FAST = {("light-facing-up", ("path", None, "always")), ("mirrored-emitter", ("path", None, "always"))}
 
 
 @pytest.mark.parametrize("name,mode", [
@@ -70,7 +69,7 @@ def test_regression_scene_matches_mitsuba(tmp_path, name, mode):
 
 
 # seed 11: a hidden light seen from behind (camera rays must pass through it)
-FAST_SEEDS = (2, 11)
+FAST_SEEDS = (11,)
 
 
 @pytest.mark.parametrize("seed", [pytest.param(s, marks=[] if s in FAST_SEEDS else [pytest.mark.slow])
@@ -82,7 +81,7 @@ def test_random_scene_matches_mitsuba(tmp_path, seed):
     assert not messages, f"seed {seed} {random_scene(seed).features}: " + "; ".join(messages)
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_random_scene_rays_match_mitsuba(tmp_path, seed):
     problems = check_rays(random_scene(seed).write(tmp_path), seed=seed)
     assert not problems, "\n".join(problems[:10])

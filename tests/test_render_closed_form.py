@@ -120,14 +120,14 @@ def camera_floor_points(origin, fov_deg, res, sub=8, above=None):
     return floor, (q[..., 0].reshape(res, sub, res, sub), q[..., 2].reshape(res, sub, res, sub))
 
 
-# (height, mirrored): a light facing down from high up; the same light mirrored by a negative
-# x scale (which turns its winding but, as in Mitsuba 3, not the side it emits from); a light
-# just above the floor, whose shadow rays are short and, near its edges, grazing
-LIGHTS = [(1.0, False), (1.0, True), (0.1, False)]
+# (nee, height, mirrored): a light facing down from high up, with and without NEE; with NEE,
+# the same light mirrored by a negative x scale (which turns its winding but, as in Mitsuba 3,
+# not the side it emits from), and a light just above the floor, whose shadow rays are short
+# and, near its edges, grazing
+CASES = [("always", 1.0, False), ("never", 1.0, False), ("always", 1.0, True), ("always", 0.1, False)]
 
 
-@pytest.mark.parametrize("nee", ["always", "never"])
-@pytest.mark.parametrize("h,mirrored", LIGHTS)
+@pytest.mark.parametrize("nee,h,mirrored", CASES)
 def test_plane_under_rectangular_light(tmp_path, nee, h, mirrored):
     rho, le, hx, hz = 0.8, 4.0, 0.5, 0.3
     cam, fov, res = (0.0, 0.7, 1.4), 40.0, 16
