@@ -12,8 +12,9 @@ jaxppg supports:
   ``lookat``, sometimes ``flip_normals``;
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``
   (GGX, various IORs) and ``twosided`` at random;
-- one to three area lights on rectangles, cubes and meshes facing any way (mirrored and
-  flipped too), or only the environment;
+- one to three area lights on rectangles, cubes and meshes facing any way (mirrored too,
+  and flipped rectangles: a closed light flipped inwards lights only its inside, where
+  only NEE's shadow-ray epsilon lets a little out), or only the environment;
 - a camera anywhere (inside a closed room), ``max_depth`` 1–8 or −1, ``rr_depth``,
   ``hide_emitters``.
 
@@ -220,7 +221,7 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
         light_bsdf = _bsdf(rng, "diffuse") if rng.random() < 0.5 else None
         b.shape(kind, _transform_ops(rng, size, rng.uniform(-1, 1, 3) * inner),
                 bsdf=light_bsdf, emitter=f'<emitter type="area">{_rgb("radiance", radiance)}</emitter>',
-                flip=rng.random() < 0.2)
+                flip=(rng.random() < 0.2) and kind == "rectangle")   # see the module docstring
         b.features["lights"].append(str(kind))
     if env is None and lights == 0:
         env = rng.uniform(0.2, 1.0, 3)

@@ -39,25 +39,29 @@ def _shading_normal(tris, prim, b0, b1, b2, ng):
     return jnp.where(vecmath.dot(ns, ns) > 0, ns, ng)
 
 
-def spawn(p, ng, direction):
-    """Ray origin for leaving ``p`` along ``direction``: p pushed off the surface along ±ng.
+# Mitsuba 3's RayEpsilon<float> (1500 float32 ulps of 1) and ShadowEpsilon (10 of those):
+# the same offsets decide the same grazing and edge cases (e.g. how much of a closed light's
+# inward emission leaks past its edges to NEE's shadow rays).
+RAY_EPSILON = 1500 * 2.0 ** -24
+SHADOW_EPSILON = 10 * RAY_EPSILON
 
-    The offset (1 + max|p_i|)·2⁻¹⁶ stays well above the float32 error of p while being
-    invisible at the scale of the bundled scenes.
-    """
-    scale = (1.0 + vecmath.max3(jnp.abs(p))) * (2.0 ** -16)
+
+def spawn(p, ng, direction):
+    """Ray origin for leaving ``p`` along ``direction``: p pushed off the surface along ±ng
+    by (1 + max|p_i|) · `RAY_EPSILON`, above the float32 error of p (Mitsuba's ``offset_p``)."""
+    scale = (1.0 + vecmath.max3(jnp.abs(p))) * RAY_EPSILON
     side = jnp.where(vecmath.dot(ng, direction) >= 0, 1.0, -1.0)
     return p + (side * scale) * ng
 
 
-def shadow_ray(p, ng, direction, target, distance, epsilon):
+def shadow_ray(p, ng, direction, target, distance):
     """Origin, direction and ``tmax`` of the ray from ``p`` (pushed off by `spawn`) to the
     point ``target`` at ``distance`` along ``direction``; aimed from the pushed origin so that
-    it reaches ``target`` at its full length, and stopped ``epsilon`` (relative) short of it,
-    as Mitsuba's ``spawn_ray_to``. ``distance = inf`` (an environment) keeps ``direction``."""
+    it reaches ``target`` at its full length, and stopped `SHADOW_EPSILON` (relative) short of
+    it, as Mitsuba's ``spawn_ray_to``. ``distance = inf`` (an environment) keeps ``direction``."""
     origin = spawn(p, ng, direction)
     finite = jnp.isfinite(distance)
     to_target = jnp.where(finite, target - origin, direction)
     length = jnp.sqrt(vecmath.dot(to_target, to_target))
     aimed = to_target / jnp.where(length > 0, length, 1.0)
-    return origin, aimed, jnp.where(finite, length * (1.0 - epsilon), jnp.inf)
+    return origin, aimed, jnp.where(finite, length * (1.0 - SHADOW_EPSILON), jnp.inf)

@@ -30,7 +30,6 @@ from .geometry import shadow_ray, spawn, surface_at
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
 # (survival ≤ 0.99 per bounce: 0.99^4096 ≈ 1e-18).
 UNBOUNDED_DEPTH = 4096
-SHADOW_EPSILON = 1e-4
 CHUNK = 1 << 14   # lanes per traced chunk of a compacted batch (its arrays stay in cache)
 
 
@@ -185,7 +184,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
             p_dir = mixture.mis_pdf(guide, g, leaf, p_dir, em.direction)
         usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
         shadow_origin, shadow_direction, tmax = shadow_ray(s.p, s.ng, em.direction, em.point,
-                                                           em.distance, SHADOW_EPSILON)
+                                                           em.distance)
         visible = usable & ~accel.occluded(scene.accel, shadow_origin, shadow_direction,
                                            jnp.where(usable, tmax, 0.0))
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
