@@ -157,18 +157,6 @@ def _disagreement(path, reference, integrator, nee, preset="improved"):
     return None if second.ok else f"{first}; at {spp} spp, seed 1: {second}"
 
 
-def smooth_lights(scene) -> bool:
-    """Whether an area light has shading normals more than 1° off the line of its face
-    normals (a mirrored light's are opposite, which changes no density). There
-    Mitsuba 3's NEE (and so its reference) takes the density from the shading normal and is
-    biased against BSDF sampling (README, "Scene support"): renders without NEE are not
-    compared with it."""
-    tris, emitters = scene.arrays.tris, np.asarray(scene.arrays.lights.tri)
-    ng = np.asarray(tris.ng)[:, emitters]
-    cosines = [np.abs(np.sum(np.asarray(n)[:, emitters] * ng, axis=0)) for n in (tris.n0, tris.n1, tris.n2)]
-    return bool(np.min(cosines) < np.cos(np.radians(1.0)))
-
-
 def check_seed(seed, folder, guided=False, rays=True):
     """Every comparison of random scene ``seed``; returns a list of disagreement messages.
 
@@ -184,8 +172,6 @@ def check_seed(seed, folder, guided=False, rays=True):
     if guided:
         preset, nee = guided_mode(seed)
         runs.append(("ppg", nee, preset))
-    if smooth_lights(jaxppg.load_scene(path)):
-        runs = [run for run in runs if run[1] == "always"]
     for integrator, nee, preset in runs:
         message = _disagreement(path, reference, integrator, nee, preset)
         if message:

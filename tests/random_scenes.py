@@ -12,9 +12,14 @@ jaxppg supports:
   ``lookat``, sometimes ``flip_normals``;
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``
   (GGX, various IORs) and ``twosided`` at random;
-- one to three area lights on rectangles, cubes and meshes facing any way (mirrored too,
-  and flipped rectangles: a closed light flipped inwards lights only its inside, where
-  only NEE's shadow-ray epsilon lets a little out), or only the environment;
+- one to three area lights on rectangles, cubes and faceted meshes facing any way (mirrored
+  too, and flipped rectangles: a closed light flipped inwards lights only its inside, where
+  only NEE's shadow-ray epsilon lets a little out), or only the environment. Mesh lights
+  have ``face_normals``: on smooth ones Mitsuba 3's NEE takes its density from the shading
+  normal and is biased against BSDF sampling, by an amount its choice of emitter weights
+  (README, "Scene support"), so neither jaxppg without NEE nor, with several emitters,
+  jaxppg's NEE (which chooses by power) can agree with it there; `tests/test_lights.py` and
+  the regression scene ``random-room-2`` (a smooth light) cover those lights;
 - a camera anywhere (inside a closed room), ``max_depth`` 1–8 or −1, ``rr_depth``,
   ``hide_emitters``.
 
@@ -221,7 +226,7 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
         light_bsdf = _bsdf(rng, "diffuse") if rng.random() < 0.5 else None
         b.shape(kind, _transform_ops(rng, size, rng.uniform(-1, 1, 3) * inner),
                 bsdf=light_bsdf, emitter=f'<emitter type="area">{_rgb("radiance", radiance)}</emitter>',
-                flip=(rng.random() < 0.2) and kind == "rectangle")   # see the module docstring
+                flip=(rng.random() < 0.2) and kind == "rectangle", face_normals=True)   # see above
         b.features["lights"].append(str(kind))
     if env is None and lights == 0:
         env = rng.uniform(0.2, 1.0, 3)
