@@ -5,13 +5,15 @@ import numpy as np
 import pytest
 
 import jaxppg
-from estimates import agreement
+from estimates import agreement, load
+from jaxppg import vecmath
 from jaxppg.errors import JaxppgError
 from jaxppg.guiding import parameters, schedule
 from jaxppg.guiding.integrator import _trace_guided, render_ppg
 from jaxppg.render import film as film_ops
+from jaxppg.render.camera import generate_rays
 from jaxppg.render.driver import path_settings
-from jaxppg.render.path import CHUNK
+from jaxppg.render.path import CHUNK, trace
 from mitsuba_reference import AGREEMENT_DEFAULTS, mitsuba_render
 
 SCENES = jaxppg.api.BUNDLED_SCENES
@@ -158,3 +160,47 @@ def test_huge_radiance_and_tiny_light_stay_finite(tmp_path):
     assert np.all(np.isfinite(result.image)) and np.all(np.isfinite(result.variance))
     for leaf in (result.tree.sampling.sums, result.tree.payload.theta):
         assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+BSDF_ONLY = """<scene version="3.0.0">
+  <integrator type="path"><integer name="max_depth" value="16"/><integer name="rr_depth" value="100"/></integrator>
+  <sensor type="perspective">
+    <float name="fov" value="50"/>
+    <transform name="to_world"><lookat origin="0, 0.6, 2.2" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="12"/><rfilter type="box"/></film>
+  </sensor>
+  <emitter type="constant"><rgb name="radiance" value="1, 0.8, 0.6"/></emitter>
+  <shape type="rectangle">
+    <transform name="to_world"><scale value="3"/><rotate x="1" angle="-90"/><translate y="-0.5"/></transform>
+    <bsdf type="diffuse"><rgb name="reflectance" value="0.6"/></bsdf>
+  </shape>
+  <shape type="cube">
+    <transform name="to_world"><scale value="0.4"/><rotate x="0.3" y="0.9" z="0.3162278" angle="30"/></transform>
+    <bsdf type="roughdielectric"><string name="distribution" value="ggx"/><float name="alpha" value="0.5"/>
+      <float name="int_ior" value="1.9"/></bsdf>
+  </shape>
+</scene>"""
+
+
+def test_guiding_with_alpha_one_traces_the_paths_of_bsdf_sampling(tmp_path):
+    """With α = 1 every guided direction is the BSDF's own draw, so a guided trace must give
+    each path the radiance the unguided tracer gives it (same rays, same random numbers,
+    Russian roulette out of reach): in particular the draws the BSDF sampler rejects (a rough
+    dielectric's reflections that leave below the surface) must end the path there too."""
+    scene = load(BSDF_ONLY, tmp_path)
+    params = parameters.resolve("improved", None, {"bsdfSamplingFractionLoss": "none",
+                                                   "bsdfSamplingFraction": "1"})
+    tree = render_ppg(scene, params, spp=8, nee="never").tree
+    settings = path_settings(scene, "never")
+    spp, key = 32, jax.random.key(5)
+    guided, _, _ = _trace_guided(scene.arrays, settings, params, scene.width, scene.height, spp,
+                                 tree, key, jnp.asarray(True), jnp.asarray(False))
+    k_jitter, k_trace = jax.random.split(key)
+    pixels = scene.width * scene.height
+    origin, direction = generate_rays(scene.arrays.camera, scene.width, scene.height,
+                                      jnp.arange(spp * pixels, dtype=jnp.int32) % pixels,
+                                      vecmath.uniform(k_jitter, (2, spp * pixels)))
+    plain, _, _ = trace(scene.arrays, settings, k_trace, origin, direction)
+    plain = np.asarray(plain)
+    assert np.mean(plain > 0) > 0.5
+    np.testing.assert_allclose(np.asarray(guided), plain, rtol=1e-4, atol=1e-6)

@@ -2,7 +2,8 @@
 
 With probability α the BSDF is sampled, otherwise the vertex's spatial leaf's sampling
 D-tree; either way the direction's density is p_final = α p_bsdf + (1 − α) p_guide and its
-weight f·cos / p_final. Delta-only BSDFs (and every vertex while the SD-tree is not built
+weight f·cos / p_final (0 for a draw the BSDF sampler rejected: p_bsdf is the density of the
+draws that succeed). Delta-only BSDFs (and every vertex while the SD-tree is not built
 yet) sample the BSDF alone: p_final = p_bsdf, p_guide = 0.
 """
 from typing import NamedTuple
@@ -69,7 +70,10 @@ def sample(guide: Guide, g, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -
     wo_local = jnp.where(use_guide, vecmath.to_local(direction, *frame), bs.wo)
     f_cos, p_bsdf = bsdf.eval_pdf_at(g, wi, wo_local)
     p_final = a * p_bsdf + (1 - a) * p_guide
-    ok = p_final > 0
+    # a draw the BSDF sampler rejected (e.g. a rough dielectric's reflection off a microfacet
+    # that leaves below the surface) is a failed sample of weight 0: p_bsdf counts only the
+    # draws that succeed, so weighting the direction by f·cos / p_final would count it twice
+    ok = (p_final > 0) & (use_guide | (bs.pdf > 0))
     weight = jnp.where(ok, f_cos / jnp.where(ok, p_final, 1.0), 0.0)
     return VertexSample(
         direction=direction,
