@@ -187,11 +187,16 @@ def main(argv=None):
                         help="share of the seeds also rendered with ppg (every k-th seed)")
     parser.add_argument("--keep", help="folder to keep the scenes in (default: a temporary one)")
     args = parser.parse_args(argv)
-    if ":" in args.seeds:
-        start, stop = map(int, args.seeds.split(":"))
-        seeds = range(start, stop)
-    else:
-        seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        if ":" in args.seeds:
+            start, stop = map(int, args.seeds.split(":"))
+            seeds = range(start, stop)
+        else:
+            seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        parser.error(f"--seeds {args.seeds!r}: give START:STOP or a comma list of integers")
+    if not 0 <= args.guided <= 1:
+        parser.error(f"--guided {args.guided}: must be a share in [0, 1]")
     every = max(1, round(1 / args.guided)) if args.guided > 0 else 0
     failed = 0
     with tempfile.TemporaryDirectory() as tmp:
