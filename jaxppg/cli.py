@@ -1,4 +1,4 @@
-"""The ``jaxppg`` command line (contract in DESIGN.md).
+"""The ``jaxppg`` command line (options and exit status: README.md, "Rendering").
 
     jaxppg render [SCENE.xml] [--spp N | --time SECONDS] [--integrator path|ppg]
                   [--preset paper|improved] [--nee never|always|kickstart] [--seed S]

@@ -9,7 +9,7 @@ from jaxppg.guiding import alpha
 
 
 def closed_form_gradient(theta, s, loss):
-    """PPG-SPEC §5 in float64: per leaf, Σ w_i g_i / Σ w_i + 0.01 θ with
+    """docs/algorithm.md §7.4 in float64: per leaf, Σ w_i g_i / Σ w_i + 0.01 θ with
     g_i = −(F/q)(p_b − p_g)/p_final · α(1 − α)  (kl)  or  −F²/(q p_final²)(p_b − p_g) α(1 − α)  (var)."""
     theta = np.asarray(theta, np.float64)
     leaf = np.asarray(s.leaf)

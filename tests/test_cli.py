@@ -41,6 +41,7 @@ def test_guided_render_writes_per_iteration_stats(tmp_path):
     for it in iterations:
         assert {"spp", "seconds", "variance", "weight", "mean_bsdf_fraction", "stree_leaves", "dtree_nodes"} <= set(it)
     assert iterations[-1]["weight"] == 1.0            # paper: automatic = keep the final iteration
+    assert iterations[0]["mean_bsdf_fraction"] == 1.0  # nothing learned yet: BSDF sampling only
     assert iterations[1]["mean_bsdf_fraction"] == 0.5  # paper: fixed α
     assert data["parameters"]["sppPerPass"] == 2 and data["parameters"]["spatialFilter"] == "nearest"
     assert np.all(np.isfinite(io.read_exr(out)))

@@ -37,6 +37,14 @@ def test_automatic_stops_when_the_extrapolated_variance_grows():
     assert schedule.stop_learning([1.0, 1.0], [1, 2], 13)     # no improvement: 1/13 > 1/15
 
 
+def test_automatic_takes_no_decision_on_an_unknown_variance():
+    """σ² = 0 (a black image: the light not yet found) or inf (< 2 spp) says nothing about
+    how well the distribution guides, so learning goes on, as the combination ignores it."""
+    assert not schedule.stop_learning([0.0, 1.0], [1, 2], 13)
+    assert not schedule.stop_learning([float("inf"), 1.0], [1, 2], 13)
+    assert not schedule.stop_learning([1.0, 0.0], [1, 2], 13)
+
+
 def test_presets_and_reference_names():
     paper, improved = parameters.resolve("paper"), parameters.resolve("improved")
     assert (paper.sample_combination, paper.spatial_filter, paper.directional_filter,

@@ -1,4 +1,4 @@
-"""Refinement and build on hand-built trees (PPG-SPEC §2), overflow, and learning a known
+"""Refinement and build on hand-built trees (docs/algorithm.md §3), overflow, and learning a known
 distribution (KL divergence falls as samples grow)."""
 import jax
 import jax.numpy as jnp

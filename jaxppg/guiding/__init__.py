@@ -2,7 +2,7 @@
 
 Modules: ``directions`` (equal-area map), ``sdtree`` (layout, lookup, pdf, sample), ``splat``
 (recording with filters), ``refine`` (refinement and build), ``inspect`` (npz, images, stats).
-Cycle per iteration k (PPG-SPEC §2)::
+Cycle per iteration k (docs/algorithm.md §8.1; refinement and build §3)::
 
     from jaxppg.guiding.refine import build, refine
     tree = sdtree.new(bbox_min, bbox_max, SDTreeConfig(...))

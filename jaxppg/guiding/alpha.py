@@ -1,4 +1,5 @@
-"""Learning the BSDF selection probability α = sigmoid(θ) by gradient descent (PPG-SPEC §5).
+"""Learning the BSDF selection probability α = sigmoid(θ) by gradient descent
+(docs/algorithm.md §7).
 
 A direction at a vertex in spatial leaf l is drawn from the mixture
 p_final = α p_bsdf + (1 − α) p_guide. The KL divergence D(p_ideal ‖ p_final), with
@@ -8,8 +9,9 @@ p_ideal ∝ F = L·f·cos, has the one-sample gradient, for a direction drawn fr
 
 which is the gradient of the surrogate  −(F / q) · log p_final(α)  with F / q held fixed.
 The variance objective ∫F²/p_final gives  (F² / q) / p_final(α)  likewise. So the objective
-below is written as a function of θ, and `jax.grad` of it *is* the estimator of the spec;
-the chain rule through the sigmoid supplies α(1 − α), and the L2 term 0.005 θ² adds 0.01 θ.
+below is written as a function of θ, and `jax.grad` of it *is* that estimator
+(docs/algorithm.md §7.4); the chain rule through the sigmoid supplies α(1 − α), and the
+L2 term 0.005 θ² adds 0.01 θ.
 
 α and 1 − α are formed as exp(log_sigmoid(±θ)), so their derivatives stay accurate where
 α rounds to 0 or 1 in float32 (θ near the clamp ±20).
@@ -153,7 +155,7 @@ def _bounded(grad):
 
 def record_gradients(theta, samples: SelectionSamples, loss: str):
     """Per record, ∂/∂θ of J(θ) + ½·0.01·θ² at the record's own ``theta`` (any shape, like
-    the samples' fields): the spec's one-sample gradient plus the L2 term."""
+    the samples' fields): the one-sample gradient of docs/algorithm.md §7.4 plus the L2 term."""
     per_record = lambda th: jnp.sum(sample_objective(th, samples, loss) + 0.5 * L2_WEIGHT * th * th)
     return _bounded(jax.grad(per_record)(theta))
 

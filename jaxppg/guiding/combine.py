@@ -1,4 +1,4 @@
-"""Combining the images of the learning iterations (PPG-SPEC §6, improvement 1).
+"""Combining the images of the learning iterations (docs/algorithm.md §9).
 
 Iteration i renders N_i samples per pixel. Its per-sample variance estimate is
 σ_i² = mean over pixels of min(lum(pixel sample variance), 10⁴) (the clamp keeps a few

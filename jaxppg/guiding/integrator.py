@@ -1,4 +1,5 @@
-"""The guided path tracer (`ppg`): iterative learning of the SD-tree and α (PPG-SPEC §2–§7).
+"""The guided path tracer (`ppg`): iterative learning of the SD-tree and α (docs/algorithm.md §8;
+sampling §6, α §7, combination §9, NEE modes §10).
 
 Per iteration k: refine the SD-tree (split rule and D-tree rebuild), render 2^k passes of
 `sppPerPass` samples per pixel, then build (the building trees become the sampling trees).

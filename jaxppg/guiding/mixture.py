@@ -1,4 +1,4 @@
-"""One-sample MIS between the BSDF and the SD-tree at a path vertex (PPG-SPEC §3).
+"""One-sample MIS between the BSDF and the SD-tree at a path vertex (docs/algorithm.md §6).
 
 With probability α the BSDF is sampled, otherwise the vertex's spatial leaf's sampling
 D-tree; either way the direction's density is p_final = α p_bsdf + (1 − α) p_guide and its

@@ -1,4 +1,5 @@
-"""The guided integrator's parameters, by the reference implementation's names (PPG-SPEC §7).
+"""The guided integrator's parameters, by the reference implementation's names
+(docs/algorithm.md §11).
 
 Values come, in increasing priority, from the preset (`paper` or `improved`, default
 `improved`), the scene's ``<integrator type="guided_path">`` block, and ``--set NAME=VALUE``.

@@ -1,4 +1,4 @@
-"""Per-path vertex records for training the SD-tree and α (PPG-SPEC §4).
+"""Per-path vertex records for training the SD-tree and α (docs/algorithm.md §4).
 
 A pass keeps, for the first K vertices of each of its paths, ``[K, N]`` arrays (N lanes) of
 what the vertex knew when it sampled its continuation direction ω: position, ω, the

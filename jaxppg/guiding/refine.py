@@ -1,4 +1,4 @@
-"""Refinement between iterations (PPG-SPEC §2), inside the fixed capacities.
+"""Refinement between iterations (docs/algorithm.md §3), inside the fixed capacities.
 
 ``refine`` ("before each iteration", the reference's ``resetSDTree``):
 

@@ -29,7 +29,7 @@ is its child's total, so the product telescopes to 4^d s / Σ s_root for the lea
 (depth d, sum s) holding (u, v), which :func:`square_pdf` evaluates. A leaf whose sampling tree has no
 energy or no weight is uniform, 1 / 4π. :func:`sample` descends choosing quadrant q with
 probability s_q / Σ s at each level (its uniform against two of the node's thresholds,
-`SamplingTables`), then places the point uniformly in the leaf quadrant reached (PPG-SPEC §1); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
+`SamplingTables`), then places the point uniformly in the leaf quadrant reached (docs/algorithm.md §2.4); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
 (one per level, two for the placement), so that the descent carries nothing but the node.
 
 Payload. ``payload`` is any pytree of arrays with leading dimension S (by default

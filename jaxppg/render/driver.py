@@ -75,7 +75,7 @@ def sample_budget(scene, spp, seconds):
 
 
 def run_stats(scene, integrator, settings, spp, compile_seconds, render_seconds, nee, seed, rays):
-    """The stats JSON fields common to both integrators (DESIGN.md's contract)."""
+    """The stats JSON fields common to both integrators (README.md, "Rendering")."""
     return {
         "scene": scene.description.path, "integrator": integrator, "spp": spp,
         "width": scene.width, "height": scene.height, "compile_seconds": compile_seconds,

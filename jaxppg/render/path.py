@@ -43,8 +43,9 @@ class PathSettings(NamedTuple):
 
 
 class Tally(NamedTuple):
-    """Counts summed over a batch: rays traced (closest-hit and shadow), and at guided
-    vertices that sampled a non-delta direction, their number and Σ α (for the stats)."""
+    """Counts summed over a batch: rays traced (closest-hit and shadow), and at vertices
+    of a guided trace that sampled a non-delta direction, their number and Σ α, the BSDF's
+    selection probability there (1 while the SD-tree is not built), for the stats."""
     rays: jnp.ndarray         # [] int32
     vertices: jnp.ndarray     # [] int32
     alpha_sum: jnp.ndarray    # [] float32
@@ -204,7 +205,8 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     if guide is not None:
         counted = active & (vs.pdf > 0) & ~vs.delta
         tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
-                               alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, guide.alpha[leaf], 0.0)))
+                               alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted & guide.built, guide.alpha[leaf],
+                                                                              counted.astype(jnp.float32))))
     bounce = None
     if keep:
         bounce = records.BounceRecord(
