@@ -4,7 +4,8 @@
                   [--preset paper|improved] [--nee never|always|kickstart] [--seed S]
                   [--set NAME=VALUE ...] [--out IMAGE.exr] [--stats STATS.json]
 
-Writes IMAGE.exr and a tonemapped IMAGE.png beside it; bad input prints one message and
+Writes IMAGE.exr and a tonemapped IMAGE.png beside it (and the stats JSON), all or none;
+the output paths are checked before the scene is loaded. Bad input prints one message and
 exits with status 2.
 
 Compiled programs are kept on disk between runs (JAX's persistent compilation cache), as
@@ -71,14 +72,15 @@ def _render(args):
     out = Path(args.out or Path(scene_path).with_suffix(".exr").name)
     if out.suffix.lower() != ".exr":
         raise JaxppgError(f"--out {out}: the image is written as OpenEXR; use a .exr name")
+    io.check_output(out, "--out")
+    io.check_output(out.with_suffix(".png"), "--out (its PNG preview)")
+    if args.stats:
+        io.check_output(args.stats, "--stats")
     scene = api.load_scene(scene_path, **defaults)
     image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
                               integrator=args.integrator, nee=args.nee, seed=args.seed,
                               preset=args.preset, params=guided)
-    io.write_exr(out, image)
-    io.write_png(out.with_suffix(".png"), image)
-    if args.stats:
-        io.write_json(args.stats, stats)
+    io.write_render(out, image, args.stats, stats)
     print(f"{out}: {stats['width']}x{stats['height']}, {stats['spp']} spp in "
           f"{stats['render_seconds']:.2f} s ({stats['paths_per_second'] / 1e6:.3f} Mpaths/s, "
           f"compile {stats['compile_seconds']:.1f} s, {stats['device']})")

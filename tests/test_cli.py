@@ -79,6 +79,51 @@ def test_bad_input_is_one_message(tmp_path, monkeypatch, capsys, argv, needle):
     assert list(tmp_path.iterdir()) == []
 
 
+def _no_render(monkeypatch):
+    """Make `api.render` fail the test: the outputs must be refused before rendering."""
+    def render(*args, **kwargs):
+        raise AssertionError("rendered before the outputs were checked")
+    monkeypatch.setattr(cli.api, "render", render)
+
+
+@pytest.mark.parametrize("option,target,needle", [
+    ("--out", "no-such-folder/x.exr", "no-such-folder does not exist"),
+    ("--out", "folder.exr", "is a folder"),
+    ("--stats", "no-such-folder/s.json", "no-such-folder does not exist"),
+    ("--stats", "folder.exr", "is a folder"),
+])
+def test_output_paths_are_refused_before_the_render(tmp_path, monkeypatch, capsys, option, target, needle):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "folder.exr").mkdir()
+    _no_render(monkeypatch)
+    argv = ["render", option, target] + (["--out", "x.exr"] if option == "--stats" else [])
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxppg: error: " + option) and needle in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder.exr"]
+
+
+def test_a_failed_write_leaves_no_output(tmp_path, monkeypatch, capsys):
+    """EXR, PNG and stats are written all or none: a stats write that fails removes the rest."""
+    monkeypatch.chdir(tmp_path)
+    stats = {"width": 4, "height": 4, "spp": 1, "render_seconds": 0.0, "paths_per_second": 0.0,
+             "compile_seconds": 0.0, "device": "cpu"}
+    monkeypatch.setattr(cli.api, "render", lambda *a, **k: (np.ones((4, 4, 3), np.float32), stats))
+
+    def full_disk(tmp, data):
+        raise OSError(28, "No space left on device", tmp)
+    monkeypatch.setattr(io, "_json", full_disk)
+    assert cli.main(["render", "--out", "x.exr", "--stats", "x.json"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxppg: error:") and "No space left" in err, err
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cli.api, "render", lambda *a, **k: (np.ones((4, 4, 3), np.float32), stats))
+    assert cli.main(["render", "--out", "x.exr", "--stats", "x.json"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.exr", "x.json", "x.png"]
+
+
 def test_bad_scene_from_the_shell_has_no_traceback(tmp_path):
     bad = tmp_path / "bad.xml"
     bad.write_text("<scene version='3.0.0'><shape type='teapot'/></scene>")
