@@ -63,6 +63,28 @@ def test_hidden_emitters_let_camera_rays_through(tmp_path):
     assert not np.any(image)
 
 
+EMPTY = """<scene version="3.0.0">
+  <sensor type="perspective">
+    <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="6"/>
+      <rfilter type="box"/></film>
+  </sensor>
+  {environment}
+</scene>"""
+
+
+@pytest.mark.parametrize("radiance", [None, (0.5, 1.0, 2.0)], ids=["nothing", "environment"])
+def test_a_scene_without_shapes_renders_its_environment(tmp_path, radiance):
+    """No shapes: every camera ray escapes and sees the environment's constant radiance, or
+    black without one."""
+    environment = "" if radiance is None else (
+        f'<emitter type="constant"><rgb name="radiance" value="{", ".join(map(str, radiance))}"/></emitter>')
+    scene = load(EMPTY.format(environment=environment), tmp_path)
+    image, _, _ = render_with_variance(scene, 2, nee="always", seed=0)
+    assert image.shape == (6, 8, 3)
+    np.testing.assert_array_equal(image, np.broadcast_to(np.float32(radiance or 0.0), image.shape))
+    assert scene.num_triangles == 0
+
+
 PLANE = """<scene version="3.0.0">
   <integrator type="path"><integer name="max_depth" value="2"/></integrator>
   <sensor type="perspective">

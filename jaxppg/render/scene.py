@@ -4,10 +4,11 @@
 a pytree of device arrays (`Scene.arrays`, passed into jitted code) plus the static settings
 (image size, sample count, integrator parameters) that shape the compiled program.
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import jax.numpy as jnp
+
 import numpy as np
 
 from .. import accel
@@ -53,7 +54,7 @@ class Scene:
 
     @property
     def num_triangles(self):
-        return int(self.arrays.tris.material.shape[0])
+        return len(self.description.p0)
 
 
 def _soa(a):
@@ -67,9 +68,18 @@ def _flat(ng, n0, n1, n2, order, tolerance=1e-6):
                     for n in (n0, n1, n2)))
 
 
+def _placeholder_triangle(d):
+    """A scene without shapes as one degenerate, black triangle (the accelerator leaves it
+    out, so no ray hits it) with one diffuse material: every table keeps a row to gather."""
+    zeros = np.zeros((1, 3), np.float32)
+    return replace(d, p0=zeros, p1=zeros, p2=zeros, n0=zeros, n1=zeros, n2=zeros,
+                   material=np.zeros(1, np.int32), emitter=np.full(1, -1, np.int32),
+                   bsdfs=list(d.bsdfs) or [bsdf.Material("diffuse")])
+
+
 def build_scene(description) -> Scene:
     """Build the BVH and the device arrays for a `SceneDescription`."""
-    d = description
+    d = description if len(description.p0) else _placeholder_triangle(description)
     bvh, order = accel.build_bvh(d.p0, d.p1, d.p2)
     p0, p1, p2 = (np.asarray(v, np.float64)[order] for v in (d.p0, d.p1, d.p2))
     e1, e2 = p1 - p0, p2 - p0
@@ -91,4 +101,4 @@ def build_scene(description) -> Scene:
     arrays = SceneArrays(accel=bvh, tris=tris, materials=bsdf.pack_materials(d.bsdfs),
                          lights=lights.make_lights(0.5 * double_area, radiance, d.env_radiance, radius),
                          camera=camera.make_camera(d.camera))
-    return Scene(description=d, arrays=arrays, bbox_min=bbox_min, bbox_max=bbox_max)
+    return Scene(description=description, arrays=arrays, bbox_min=bbox_min, bbox_max=bbox_max)
