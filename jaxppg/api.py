@@ -1,10 +1,13 @@
-"""The Python entry points: ``load_scene`` and ``render``."""
+"""The Python entry points: ``load_scene`` and ``render``; arguments are checked here, with
+messages in Python's terms, before any work starts."""
+import math
+import numbers
 from pathlib import Path
 
 from .errors import JaxppgError
 from .guiding import parameters
 from .guiding.integrator import render_ppg
-from .render.driver import render_path
+from .render.driver import NEE_MODES, render_path
 from .render.scene import Scene, build_scene
 from .scene import load_description
 
@@ -27,6 +30,37 @@ def default_integrator(scene: Scene) -> str:
     return "ppg" if scene.description.integrator.type == "guided_path" else "path"
 
 
+SEED_RANGE = (-2 ** 63, 2 ** 63)     # JAX's keys take a 64-bit integer seed
+
+
+def _is_integer(value):
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params):
+    """Raise a `JaxppgError` naming the first argument of `render` that is unusable."""
+    if not isinstance(scene, Scene):
+        hint = " (load it with jaxppg.load_scene first)" if isinstance(scene, (str, Path)) else ""
+        raise JaxppgError(f"scene={scene!r}: expected a Scene{hint}")
+    if spp is not None and seconds is not None:
+        raise JaxppgError(f"spp={spp!r}, seconds={seconds!r}: give one budget, not both")
+    if spp is not None and not (_is_integer(spp) and spp >= 1):
+        raise JaxppgError(f"spp={spp!r}: expected a whole number of samples per pixel, at least 1")
+    if seconds is not None and not (isinstance(seconds, numbers.Real) and not isinstance(seconds, bool)
+                                    and 0 < seconds < math.inf):
+        raise JaxppgError(f"seconds={seconds!r}: expected a positive, finite number of seconds")
+    if not (_is_integer(seed) and SEED_RANGE[0] <= seed < SEED_RANGE[1]):
+        raise JaxppgError(f"seed={seed!r}: expected an integer in [-2**63, 2**63)")
+    if integrator is not None and integrator not in INTEGRATORS:
+        raise JaxppgError(f"integrator={integrator!r}: choose one of {', '.join(INTEGRATORS)}")
+    if nee is not None and nee not in NEE_MODES:
+        raise JaxppgError(f"nee={nee!r}: choose one of {', '.join(NEE_MODES)}")
+    if preset is not None and preset not in parameters.PRESETS:
+        raise JaxppgError(f"preset={preset!r}: choose one of {', '.join(parameters.PRESETS)}")
+    if params is not None and not isinstance(params, dict):
+        raise JaxppgError(f"params={params!r}: expected a dict of reference-named parameters")
+
+
 def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed=0,
            preset=None, params=None, progress=None):
     """Render ``scene``; returns ``(image [H, W, 3] float32 numpy array, stats dict)``.
@@ -39,9 +73,8 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
     of the scene's ``guided_path`` block. ``progress``: a `Progress` bar, or None for one on
     a terminal.
     """
+    check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params)
     integrator = integrator or default_integrator(scene)
-    if integrator not in INTEGRATORS:
-        raise JaxppgError(f"integrator '{integrator}': choose one of {', '.join(INTEGRATORS)}")
     if integrator == "path":
         if preset or params:
             names = ", ".join(list(params or {}) + (["preset"] if preset else []))

@@ -14,6 +14,7 @@ Mitsuba 3 keeps its kernels in ~/.drjit: in `JAXPPG_CACHE_DIR`, by default
 JAX_COMPILATION_CACHE_DIR names is left as it is.
 """
 import argparse
+import math
 import os
 import sys
 import warnings
@@ -34,21 +35,41 @@ class _Parser(argparse.ArgumentParser):
         raise JaxppgError(message)
 
 
+def _number(convert, kind, valid, requirement):
+    """An argparse type: ``convert(text)`` that is a ``kind`` and passes ``valid``."""
+    def parse(text):
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {kind}") from None
+        if not valid(value):
+            raise argparse.ArgumentTypeError(f"{text}: {requirement}")
+        return value
+    return parse
+
+
+_spp = _number(int, "a whole number", lambda v: v >= 1, "must be at least 1")
+_seconds = _number(float, "a number of seconds", lambda v: 0 < v < math.inf,
+                   "must be a positive, finite number of seconds")
+_seed = _number(int, "an integer", lambda v: api.SEED_RANGE[0] <= v < api.SEED_RANGE[1],
+                "must lie in [-2^63, 2^63)")
+
+
 def _parser():
     p = _Parser(prog="jaxppg", description="Practical Path Guiding in JAX")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("render", help="render a Mitsuba 3 XML scene")
     r.add_argument("scene", nargs="?", help="scene file (default: the bundled Cornell box)")
     budget = r.add_mutually_exclusive_group()
-    budget.add_argument("--spp", type=int, help="samples per pixel (default: the scene's sample_count)")
-    budget.add_argument("--time", type=float, dest="seconds", help="time budget in seconds")
+    budget.add_argument("--spp", type=_spp, help="samples per pixel (default: the scene's sample_count)")
+    budget.add_argument("--time", type=_seconds, dest="seconds", help="time budget in seconds")
     r.add_argument("--integrator", choices=api.INTEGRATORS,
                    help="path or ppg (default: the scene's integrator, path unless it is guided_path)")
     r.add_argument("--preset", choices=("paper", "improved"), help="guided integrator preset")
     r.add_argument("--nee", choices=("never", "always", "kickstart"),
                    help="next-event estimation (default: always for path, never for ppg; "
                         "kickstart is ppg only)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=_seed, default=0)
     r.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="a guided-integrator parameter or an XML <default> parameter")
     r.add_argument("--out", help="output EXR (default: SCENE-NAME.exr here); a PNG is written beside it")

@@ -57,7 +57,11 @@ def test_same_seed_same_image_other_seed_other_image(tmp_path):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["render", "--spp", "0"], "--spp 0"),
+    (["render", "--spp", "0"], "--spp: 0"),
+    (["render", "--spp", "x"], "--spp: 'x'"),
+    (["render", "--time", "inf"], "--time: inf"),
+    (["render", "--time", "-1"], "--time: -1"),
+    (["render", "--seed", "99999999999999999999"], "--seed: 99999999999999999999"),
     (["render", "--bogus"], "--bogus"),
     (["render", "--nee", "sometimes"], "--nee"),
     (["render", "--nee", "kickstart"], "kickstart"),

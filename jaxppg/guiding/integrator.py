@@ -210,7 +210,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
                progress=None, tree_config=None):
     """Render with the guided integrator (see `GuidedRender` for what it returns)."""
     if nee not in ("never", "always", "kickstart"):
-        raise JaxppgError(f"--nee {nee}: choose never, always or kickstart")
+        raise JaxppgError(f"nee {nee!r}: choose never, always or kickstart")
     base = path_settings(scene, "never" if nee == "never" else "always")
     settings = base._replace(record_vertices=recorded_vertices(base, params))
     spp = sample_budget(scene, spp, seconds)

@@ -88,7 +88,7 @@ def resolve(preset=None, *layers) -> GuidingParameters:
 
     Names that belong to the path integrator or the budget are skipped here."""
     if preset is not None and preset not in PRESETS:
-        raise JaxppgError(f"--preset {preset}: choose one of {', '.join(PRESETS)}")
+        raise JaxppgError(f"preset {preset!r}: choose one of {', '.join(PRESETS)}")
     params = PRESETS[preset or "improved"]
     for layer in layers:
         for name, value in (layer or {}).items():

@@ -33,7 +33,7 @@ def samples_per_launch(num_pixels: int, spp: int | None) -> int:
 def path_settings(scene, nee: str) -> PathSettings:
     """The path integrator's settings from the scene's `<integrator>` and the NEE mode."""
     if nee not in ("never", "always"):
-        raise JaxppgError(f"--nee {nee}: the path integrator takes 'never' or 'always' "
+        raise JaxppgError(f"nee {nee!r}: the path integrator takes 'never' or 'always' "
                           "('kickstart' belongs to the guided integrator)")
     params = scene.description.integrator.params
 
@@ -64,11 +64,7 @@ _launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4))
 
 def sample_budget(scene, spp, seconds):
     """The spp to render: ``spp``, or the scene's ``sample_count`` when neither budget is
-    given, or None for a time budget of ``seconds``; bad values are a `JaxppgError`."""
-    if spp is not None and spp < 1:
-        raise JaxppgError(f"--spp {spp}: must be at least 1")
-    if seconds is not None and not seconds > 0:
-        raise JaxppgError(f"--time {seconds}: must be a positive number of seconds")
+    given, or None for a time budget of ``seconds`` (both checked by `api.render`)."""
     if seconds is None and spp is None:
         return scene.description.spp
     return spp
