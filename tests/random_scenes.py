@@ -13,8 +13,9 @@ jaxppg supports:
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``
   (GGX, various IORs) and ``twosided`` at random;
 - one to three area lights on rectangles, cubes and faceted meshes facing any way (mirrored
-  too, and flipped rectangles: a closed light flipped inwards lights only its inside, where
-  only NEE's shadow-ray epsilon lets a little out), or only the environment. Mesh lights
+  and flipped rectangles; cubes and meshes neither mirrored nor flipped: a closed light that
+  faces inwards lights only its inside, where only NEE's shadow-ray epsilon lets a little
+  out, which BSDF sampling rightly never sees), or only the environment. Mesh lights
   have ``face_normals``: on smooth ones Mitsuba 3's NEE takes its density from the shading
   normal and is biased against BSDF sampling, by an amount its choice of emitter weights
   (README, "Scene support"), so neither jaxppg without NEE nor, with several emitters,
@@ -69,12 +70,15 @@ def _unit(rng):
     return v / np.linalg.norm(v)
 
 
-def _transform_ops(rng, size, centre, allow_mirror=True):
-    """A random ``to_world`` chain placing an object of about ``size`` at ``centre``."""
+def _transform_ops(rng, size, centre, mirror=True):
+    """A random ``to_world`` chain placing an object of about ``size`` at ``centre``; with
+    ``mirror`` False its determinant is positive (the same random numbers are drawn)."""
     ops = []
     extent = size * rng.uniform(0.4, 1.0, 3)
-    if allow_mirror and rng.random() < 0.35:
+    if rng.random() < 0.35:
         extent *= np.where(rng.random(3) < 0.5, -1.0, 1.0)
+    if not mirror and np.prod(extent) < 0:
+        extent[np.argmax(extent < 0)] *= -1.0
     style = rng.choice(["srt", "matrix", "lookat"], p=[0.6, 0.2, 0.2])
     if style == "srt":
         ops.append(f'<scale x="{extent[0]:.4f}" y="{extent[1]:.4f}" z="{extent[2]:.4f}"/>')
@@ -86,6 +90,8 @@ def _transform_ops(rng, size, centre, allow_mirror=True):
     elif style == "matrix":
         q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
         linear = q @ np.diag(extent) @ (np.eye(3) + 0.3 * rng.normal(size=(3, 3)))
+        if not mirror and np.linalg.det(linear) < 0:
+            linear[:, 0] *= -1.0
         m = np.eye(4)
         m[:3, :3], m[:3, 3] = linear * (size / np.cbrt(abs(np.linalg.det(linear)) + 1e-9)), centre
         ops.append(f'<matrix value="{" ".join(f"{x:.5f}" for x in m.ravel())}"/>')
@@ -224,7 +230,9 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
         area = (4 if kind == "rectangle" else 24 if kind == "cube" else 12) * size * size
         radiance = rng.uniform(0.2, 1.0, 3) * rng.uniform(0.3, 2.0) / area
         light_bsdf = _bsdf(rng, "diffuse") if rng.random() < 0.5 else None
-        b.shape(kind, _transform_ops(rng, size, rng.uniform(-1, 1, 3) * inner),
+        # a closed faceted light under a mirroring transform would face inwards (its winding
+        # turned): mirrored lights are rectangles, which emit along their transformed +z
+        b.shape(kind, _transform_ops(rng, size, rng.uniform(-1, 1, 3) * inner, mirror=kind == "rectangle"),
                 bsdf=light_bsdf, emitter=f'<emitter type="area">{_rgb("radiance", radiance)}</emitter>',
                 flip=(rng.random() < 0.2) and kind == "rectangle", face_normals=True)   # see above
         b.features["lights"].append(str(kind))
