@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jaxppg  # noqa: E402
-from estimates import agreement, render_with_variance  # noqa: E402
+from estimates import MEAN_Z, agreement, render_with_variance  # noqa: E402
 from mitsuba_reference import mitsuba_render  # noqa: E402
 from random_scenes import random_scene  # noqa: E402
 
@@ -32,6 +32,7 @@ PATH_SPP = 1024
 MITSUBA_SPP = 2048
 GUIDED_SPP = 512
 RAYS = 1024
+RETESTS = 2     # renders after a disagreement, each with 4× the samples (`_disagreement`)
 
 
 def _mitsuba():
@@ -146,15 +147,28 @@ def _disagreement(path, reference, integrator, nee, preset="improved"):
     A render that disagrees is rendered again with 4× the samples and another seed, and
     only a second disagreement counts: a heavy-tailed estimate (a small light found by BSDF
     sampling alone) often lacks its rare bright samples and then underestimates both its
-    mean and its variance, where a real bias only grows more significant with more samples.
+    mean and its variance, where a real bias only grows more significant with more samples
+    (its z-scores double with 4× the samples). So while the worst z-score falls to half or
+    less (the estimate converging), one more render with 4× the samples again decides, up to
+    `RETESTS` of them.
     """
-    first = check_render(path, integrator, nee=nee, preset=preset, reference=reference)
-    if first.ok:
-        return None
-    spp = 4 * (PATH_SPP if integrator == "path" else GUIDED_SPP)
-    second = check_render(path, integrator, nee=nee, preset=preset, reference=reference,
-                          spp=spp, seed=1)
-    return None if second.ok else f"{first}; at {spp} spp, seed 1: {second}"
+    spp, seed = (PATH_SPP if integrator == "path" else GUIDED_SPP), 0
+    result = check_render(path, integrator, nee=nee, preset=preset, reference=reference)
+    tried = []
+    while not result.ok:
+        converging = not tried or _worst_z(result) <= 0.5 * _worst_z(tried[-1][2])
+        tried.append((spp, seed, result))
+        if not converging or len(tried) > RETESTS:
+            return "; ".join(f"at {n} spp, seed {k}: {r}" for n, k, r in tried)
+        spp, seed = 4 * spp, seed + 1
+        result = check_render(path, integrator, nee=nee, preset=preset, reference=reference,
+                              spp=spp, seed=seed)
+    return None
+
+
+def _worst_z(agreement):
+    """The larger of an `Agreement`'s worst block and image-mean |z| relative to its bound."""
+    return max(abs(agreement.block_z) / agreement.block_bound, abs(agreement.mean_z) / MEAN_Z)
 
 
 def check_seed(seed, folder, guided=False, rays=True):
