@@ -45,11 +45,11 @@ def rel_mse(image, ref, ref_variance):
     return float(np.mean(((image - ref) ** 2 - ref_variance) / (ref ** 2 + 0.01)))
 
 
-def reference(scene_path, res, spp, variant):
+def reference(scene_path, res, spp, variant, cache_dir=ROOT / "out"):
     """Mitsuba 3's image of the scene at ``spp`` (its `path` integrator always uses NEE, which
     converges to the same image) and the variance of that mean per pixel, s² / n over its n
-    chunks of (at most) 1024 spp, n ≥ 2; both cached."""
-    cache = ROOT / "out" / f"reference-{scene_path.stem}-{res}-{spp}"
+    chunks of (at most) 1024 spp, n ≥ 2; both cached in ``cache_dir``."""
+    cache = Path(cache_dir) / f"reference-{scene_path.stem}-{res}-{spp}"
     mean_path, variance_path = Path(f"{cache}.exr"), Path(f"{cache}-variance.exr")
     if mean_path.exists() and variance_path.exists():
         return io.read_exr(mean_path), io.read_exr(variance_path)
@@ -60,7 +60,7 @@ def reference(scene_path, res, spp, variant):
     images = [np.asarray(mi.render(scene, spp=spp // chunks, seed=i), np.float64) for i in range(chunks)]
     mean = np.mean(images, axis=0)
     variance = np.var(images, axis=0, ddof=1) / chunks
-    mean_path.parent.mkdir(exist_ok=True)
+    mean_path.parent.mkdir(parents=True, exist_ok=True)
     io.write_exr(mean_path, mean)
     io.write_exr(variance_path, variance)
     return mean.astype(np.float32), variance.astype(np.float32)

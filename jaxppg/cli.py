@@ -107,7 +107,7 @@ def _render(args):
           f"compile {stats['compile_seconds']:.1f} s, {stats['device']})")
 
 
-def _use_compile_cache():
+def use_compile_cache():
     """Point JAX's persistent compilation cache at `JAXPPG_CACHE_DIR` (see the module
     docstring); JAX caches the programs that take a second or more to compile."""
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
@@ -127,7 +127,7 @@ def main(argv=None):
     try:
         args = _parser().parse_args(argv)
         if args.command == "render":
-            _use_compile_cache()
+            use_compile_cache()
             _render(args)
     except JaxppgError as e:
         print(f"jaxppg: error: {e}", file=sys.stderr)
