@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The speed targets of issues 3 and 4 measured on an accelerator, in one short run: for a
-# session whose task is lent the device machine (its preinstalled JAX with CUDA, numpy,
-# optax and pillow; no network), where a call's time is scarce (15 minutes a task).
+# The two speed targets measured on an accelerator, in one short run on a machine with a
+# GPU, its preinstalled JAX with CUDA, numpy, optax and pillow, and no network, where a
+# call's time is scarce.
 #
 # Here, once, the two packages jaxppg needs that the machine lacks, as wheels for its Python:
 #   echo /.whl/ >> .git/info/exclude
@@ -14,9 +14,9 @@
 # also written to $OUT/device_check.log when $OUT is set. What it prints:
 #   1. JAX's version and devices;
 #   2. benchmarks/sdtree.py: samples + pdfs and records per second against Cornell-box ray
-#      casts per second (issue 3: record and sample cost per vertex below one ray cast);
+#      casts per second (target: record and sample cost per vertex below one ray cast);
 #   3. benchmarks/guiding.py on the easy box, `improved` against PT at 256, 1024 and 4096 spp
-#      (issue 4: within 1.2x of PT's relMSE at equal time, with the spp budget and with a
+#      (target: within 1.2x of PT's relMSE at equal time, with the spp budget and with a
 #      time budget; cost per sample), row by row, so that the budgets done before the time
 #      limit are there.
 set -uo pipefail

@@ -102,7 +102,7 @@ def guided_pass(arrays, settings, params, width, height, passes, tree, tables, k
 
 def guided_run(scene, params, spp, seed=0, on_batch=None, learn_alpha=True, rate=alpha.LEARNING_RATE,
                held_out=False, config=CONFIG):
-    """The guided integrator's learning cycle with NEE off (PPG-SPEC §2) for ``spp`` samples per
+    """The guided integrator's learning cycle with NEE off (docs/algorithm.md §8.1) for ``spp`` samples per
     pixel at one sample per pass; every iteration learns (also the last). Returns the
     `Iteration` list; ``on_batch(Batch)`` sees every traced batch (with ``held_out``, also
     records of a second batch traced after the training with the same sampling tree)."""

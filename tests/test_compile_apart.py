@@ -4,7 +4,7 @@ runs (a compile there would be counted as rendering or, subtracted, hide the dev
 The clock is taken to run from the progress bar's creation (after the render's compiles)
 to the stats (after its last result is ready). Each render uses an image size no other test
 uses, so every shape-dependent operation is new to the process and would compile if the
-timed loop called it uncompiled (before session 10 both integrators did)."""
+timed loop called it uncompiled."""
 import jax
 import pytest
 
