@@ -204,9 +204,9 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     tally = state.tally._replace(rays=rays)
     if guide is not None:
         counted = active & (vs.pdf > 0) & ~vs.delta
+        alpha_here = jnp.where(guide.built, guide.alpha[leaf], 1.0)    # BSDF alone until built
         tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
-                               alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted & guide.built, guide.alpha[leaf],
-                                                                              counted.astype(jnp.float32))))
+                               alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, alpha_here, 0.0)))
     bounce = None
     if keep:
         bounce = records.BounceRecord(

@@ -8,7 +8,6 @@ from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import jax.numpy as jnp
-
 import numpy as np
 
 from .. import accel
@@ -90,7 +89,7 @@ def build_scene(description) -> Scene:
     radiance = np.zeros((len(order), 3))
     if len(d.area_radiance):
         radiance = np.where(emitter[:, None] >= 0, np.asarray(d.area_radiance)[np.maximum(emitter, 0)], 0.0)
-    points = np.concatenate([p0, p1, p2]) if len(order) else np.zeros((1, 3))
+    points = np.concatenate([p0, p1, p2])
     bbox_min, bbox_max = points.min(axis=0), points.max(axis=0)
     radius = 0.5 * float(np.linalg.norm(bbox_max - bbox_min))
     tris = Triangles(p0=_soa(p0), e1=_soa(e1), e2=_soa(e2), ng=_soa(ng),
