@@ -2,6 +2,7 @@
 messages in Python's terms, before any work starts."""
 import math
 import numbers
+import warnings
 from pathlib import Path
 
 from .errors import JaxppgError
@@ -62,7 +63,7 @@ def check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, p
 
 
 def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed=0,
-           preset=None, params=None, progress=None):
+           preset=None, params=None, progress=None, stop=None):
     """Render ``scene``; returns ``(image [H, W, 3] float32 numpy array, stats dict)``.
 
     ``spp`` samples per pixel, or a time budget in ``seconds``; with neither, the scene's
@@ -71,7 +72,10 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
     ``never`` for ppg (the paper's experiments). For ppg, ``preset`` (``paper`` |
     ``improved``) and ``params`` (reference names, e.g. ``{"sTreeThreshold": 4000}``) on top
     of the scene's ``guided_path`` block. ``progress``: a `Progress` bar, or None for one on
-    a terminal.
+    a terminal. ``stop``: an `interrupt.Stop`; once it is set (e.g. from a signal handler or
+    another thread), the render ends with what it has rendered and the stats say
+    ``"partial": true`` (`interrupt.NothingRendered` if that is nothing). Non-finite samples
+    (set to 0) are reported by a `RuntimeWarning` with their count and share.
     """
     check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params)
     integrator = integrator or default_integrator(scene)
@@ -80,8 +84,8 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
             names = ", ".join(list(params or {}) + (["preset"] if preset else []))
             raise JaxppgError(f"{names}: guided-integrator settings need integrator ppg")
         image, stats, _ = render_path(scene, spp=spp, seconds=seconds, nee=nee or "always",
-                                      seed=seed, progress=progress)
-        return image, stats
+                                      seed=seed, progress=progress, stop=stop)
+        return image, _warn_rejected(stats)
     xml = scene.description.integrator.params if scene.description.integrator.type == "guided_path" else {}
     settings = parameters.resolve(preset, xml, params)
     nee = nee or str(xml.get("nee", "never"))
@@ -91,5 +95,15 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
             raise JaxppgError(f"budgetType={kind!r}: choose spp or seconds")
         spp, seconds = (int(xml["budget"]), None) if kind == "spp" else (None, float(xml["budget"]))
     result = render_ppg(scene, settings, spp=spp, seconds=seconds, nee=nee, seed=seed,
-                        progress=progress)
-    return result.image, result.stats
+                        progress=progress, stop=stop)
+    return result.image, _warn_rejected(result.stats)
+
+
+def _warn_rejected(stats):
+    """Warn when samples were non-finite (each was set to 0, which biases the image down)."""
+    rejected = stats["rejected_samples"]
+    if rejected:
+        warnings.warn(f"{rejected} non-finite samples ({rejected / max(stats['paths'], 1):.2e} of "
+                      f"all {stats['paths']}) were set to 0: the image is biased where they fell",
+                      RuntimeWarning, stacklevel=3)
+    return stats

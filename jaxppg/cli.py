@@ -23,9 +23,12 @@ from pathlib import Path
 import jax
 
 from . import api, io
+from .render import interrupt
 from .guiding import parameters
 from .errors import JaxppgError
 
+# exit status of a render ended by a signal (the shell's 128 + signal number)
+EXIT_STATUS = {"SIGINT": 130, "SIGTERM": 143}
 # `--set` routes the guided integrator's reference parameter names there, the rest to XML.
 PPG_PARAMETERS = tuple(parameters.REFERENCE_NAMES)
 
@@ -98,13 +101,18 @@ def _render(args):
     if args.stats:
         io.check_output(args.stats, "--stats")
     scene = api.load_scene(scene_path, **defaults)
-    image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
-                              integrator=args.integrator, nee=args.nee, seed=args.seed,
-                              preset=args.preset, params=guided)
-    io.write_render(out, image, args.stats, stats)
+    with interrupt.signals(interrupt.Stop()) as stop:
+        image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
+                                  integrator=args.integrator, nee=args.nee, seed=args.seed,
+                                  preset=args.preset, params=guided, stop=stop)
+        io.write_render(out, image, args.stats, stats)
     print(f"{out}: {stats['width']}x{stats['height']}, {stats['spp']} spp in "
           f"{stats['render_seconds']:.2f} s ({stats['paths_per_second'] / 1e6:.3f} Mpaths/s, "
           f"compile {stats['compile_seconds']:.1f} s, {stats['device']})")
+    if stats["partial"]:
+        print(f"jaxppg: {stats['partial_reason']}: the render was cut short; the {stats['paths']} "
+              "samples taken were written", file=sys.stderr)
+    return EXIT_STATUS.get(stats["partial_reason"], 0)
 
 
 def use_compile_cache():
@@ -125,18 +133,31 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 def main(argv=None):
     warnings.showwarning = _show_warning
     try:
-        args = _parser().parse_args(argv)
-        if args.command == "render":
+        with interrupt.aborting_signals():
+            args = _parser().parse_args(argv)
             use_compile_cache()
-            _render(args)
+            return _render(args)
     except JaxppgError as e:
         print(f"jaxppg: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("jaxppg: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    return 0
+    except interrupt.NothingRendered as e:
+        print(f"jaxppg: {e}; nothing was written", file=sys.stderr)
+        return EXIT_STATUS[e.reason]
+    except (interrupt.Aborted, KeyboardInterrupt) as e:
+        name = str(e) if isinstance(e, interrupt.Aborted) else "SIGINT"
+        print(f"jaxppg: stopped by {name}; nothing was written", file=sys.stderr)
+        return EXIT_STATUS[name]
+
+
+def run():
+    """The ``jaxppg`` command: `main`'s status as the process's exit status."""
+    status = main()
+    if interrupt.workers_running():      # stopped during a compilation that runs on
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    sys.exit(status)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -4,13 +4,15 @@ import os
 import subprocess
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxppg import cli, io
 
 STATS_KEYS = {"scene", "integrator", "spp", "width", "height", "compile_seconds",
-              "render_seconds", "paths_per_second", "device"}
+              "render_seconds", "paths_per_second", "device", "paths", "partial",
+              "partial_reason", "spp_requested"}
 
 
 def test_render_writes_exr_png_and_stats(tmp_path):
@@ -111,7 +113,8 @@ def test_a_failed_write_leaves_no_output(tmp_path, monkeypatch, capsys):
     """EXR, PNG and stats are written all or none: a stats write that fails removes the rest."""
     monkeypatch.chdir(tmp_path)
     stats = {"width": 4, "height": 4, "spp": 1, "render_seconds": 0.0, "paths_per_second": 0.0,
-             "compile_seconds": 0.0, "device": "cpu"}
+             "compile_seconds": 0.0, "device": "cpu", "paths": 16, "partial": False,
+             "partial_reason": None}
     monkeypatch.setattr(cli.api, "render", lambda *a, **k: (np.ones((4, 4, 3), np.float32), stats))
 
     def full_disk(tmp, data):
@@ -155,3 +158,24 @@ def test_compiled_programs_are_kept_on_disk_between_runs(tmp_path):
     assert any("launch" in name for name in entries[0]), entries[0]
     assert entries[1] == entries[0]
     np.testing.assert_array_equal(images[0], images[1])
+
+
+def test_non_finite_samples_are_reported_on_stderr(tmp_path, monkeypatch, capsys):
+    """Samples made NaN in every 8th lane: each is set to 0, and stderr gives their count
+    (1/8 of 2·7² = 98 paths, i.e. 13) and share; the image stays finite."""
+    from jaxppg.render import driver
+    real_trace = driver.trace
+
+    def poisoned(*args, **kwargs):
+        radiance, tally, rec = real_trace(*args, **kwargs)
+        lane = jnp.arange(radiance.shape[1])
+        return jnp.where(lane % 8 == 0, jnp.nan, radiance), tally, rec
+
+    monkeypatch.setattr(driver, "trace", poisoned)
+    out = tmp_path / "n.exr"
+    assert cli.main(["render", "--spp", "2", "--set", "res=7", "--out", str(out),
+                     "--stats", str(tmp_path / "n.json")]) == 0
+    err = capsys.readouterr().err
+    assert "jaxppg: warning: 13 non-finite samples (1.33e-01 of all 98) were set to 0" in err
+    assert json.loads((tmp_path / "n.json").read_text())["rejected_samples"] == 13
+    assert np.all(np.isfinite(io.read_exr(out)))

@@ -86,7 +86,7 @@ def test_a_wavefront_of_the_first_live_paths_gives_them_the_full_batchs_radiance
     assert not np.any(part[:, live:])
     assert 0 < int(part_tally.rays) < int(full_tally.rays)
     film = film_ops.accumulate(film_ops.empty_film(16 * 16), jnp.asarray(part), count)
-    assert int(film.samples) == count
+    assert np.all(np.asarray(film.samples) == count)
     np.testing.assert_allclose(np.asarray(film_ops.mean(film)),
                                full[:, :live].reshape(3, count, -1).mean(axis=1), rtol=1e-5, atol=1e-7)
 

@@ -6,15 +6,19 @@ Per iteration k: refine the SD-tree (split rule and D-tree rebuild), render 2^k 
 Passes are traced several at a time, as one compacted wavefront per compiled call
 (`render_passes`): in a learning iteration up to `MAX_LEARNING_PATHS` paths, whose vertex
 records are splatted into the building trees and train α after the batch; the final
-iteration learns nothing and traces up to `MAX_PATHS_PER_LAUNCH` paths without records. Iteration 0
-samples the BSDF alone. The final image combines the iterations' images (`combine`), with
-each iteration's variance estimate and weight in the stats. Compilation (of both pass
-functions, refine, build, the iteration's estimates and the combination) is timed apart
-from rendering; nothing else is compiled inside the timed loop.
+iteration learns nothing and traces up to `MAX_PATHS_PER_LAUNCH` paths without records. A
+pass of more pixels than that is traced in tiles (`jaxppg.render.tiles`), one call each.
+Iteration 0 samples the BSDF alone. The final image combines the latest iterations' images
+(`combine`; the four it can weight are kept), with each iteration's variance estimate and
+weight in the stats. Compilation (of both pass functions, refine, build, the iteration's
+estimates and the combination) is timed apart from rendering; nothing else is compiled
+inside the timed loop. A render stopped early (`interrupt.Stop`) keeps what it has
+(docs/algorithm.md §9.4).
 
 NEE: `never`, `always`, or `kickstart` (on for the first 128 spp; records made while it is on
 get statistical weight ½).
 """
+import collections
 import time
 from functools import partial
 from typing import NamedTuple
@@ -26,6 +30,8 @@ import numpy as np
 from .. import vecmath
 from ..errors import JaxppgError
 from ..render import film as film_ops
+from ..render import interrupt, memory
+from ..render import tiles as tile_ops
 from ..render.camera import generate_rays
 from ..render.driver import MAX_PATHS_PER_LAUNCH, path_settings, run_stats, sample_budget
 from ..render.path import PathSettings, trace
@@ -69,40 +75,44 @@ def _train(tree, data, key, built, params: GuidingParameters):
 
 
 def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, width, height, spp,
-                  tree, key, built, nee_on, live=None, tables=None):
-    """``spp`` guided samples per pixel (the first ``live`` paths of them when given):
-    ``(radiance [3, spp·P], Tally, records)``; ``tables``: the tree's `sdtree.sampling_tables`
-    (computed here when not given)."""
-    num_pixels = width * height
-    pixel = jnp.arange(spp * num_pixels, dtype=jnp.int32) % num_pixels
+                  tree, key, built, nee_on, live=None, tables=None, tiles=None, tile=0):
+    """``spp`` guided samples for each pixel of tile ``tile`` of ``tiles`` (default: one
+    tile, the whole image), the first ``live`` paths of them when given:
+    ``(radiance [3, spp·B], Tally, records)``; ``tables``: the tree's
+    `sdtree.sampling_tables` (computed here when not given)."""
+    tiles = tiles or tile_ops.Tiles(width * height, width * height)
+    pixel = tile_ops.pixel_indices(tiles, tile, spp)
     k_jitter, k_trace = jax.random.split(key)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      vecmath.uniform(k_jitter, (2, spp * num_pixels)))
+                                      vecmath.uniform(k_jitter, (2, pixel.shape[0])))
     guide = make_guide(tree, selection_probabilities(tree, params), built, nee_on, tables)
     return trace(arrays, settings, k_trace, origin, direction, guide, live)
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5), donate_argnames=("tree",))
+@partial(jax.jit, static_argnums=(1, 2, 3, 4, 5, 6), donate_argnames=("tree",))
 def render_passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes,
-                  tree, tables, film, root, first_pass, count, built, nee_on, record_weight):
-    """The first ``count`` (≤ ``passes``, traced) passes of a batch, sppPerPass paths per
-    pixel each, traced with the guide as one compacted wavefront, with the key
-    fold_in(root, first_pass) (the number of passes done before). ``tables``: the tree's
-    `sdtree.sampling_tables` (the sampling trees change only in refine and build, so an
-    iteration computes them once for all its calls). In a learning iteration
-    (``settings.record_vertices > 0``) their vertex records are splatted into the building
-    trees and train α. Returns the tree, the film, the batch's `Tally` and the number of
-    records rejected. ``tree`` is donated (its buffers become the returned tree's: without
-    that, XLA copies every array of it, ~50 MB at the default capacities, on every call)."""
+                  tiles, tree, tables, film, root, first_pass, count, tile, built, nee_on,
+                  record_weight):
+    """The first ``count`` (≤ ``passes``, traced) passes of a batch on tile ``tile`` of
+    ``tiles``, sppPerPass paths per pixel each, traced with the guide as one compacted
+    wavefront, with the key `tiles.launch_key`(root, first_pass, tile) (first_pass: the
+    number of passes done before). ``tables``: the tree's `sdtree.sampling_tables` (the
+    sampling trees change only in refine and build, so an iteration computes them once for
+    all its calls). In a learning iteration (``settings.record_vertices > 0``) their vertex
+    records are splatted into the building trees and train α. Returns the tree, the film,
+    the batch's `Tally` and the number of records rejected. ``tree`` is donated (its buffers
+    become the returned tree's: without that, XLA copies every array of it, ~50 MB at the
+    default capacities, on every call)."""
     m = params.spp_per_pass
-    k_trace, k_splat = jax.random.split(jax.random.fold_in(root, first_pass))
+    k_trace, k_splat = jax.random.split(tile_ops.launch_key(tiles, root, first_pass, tile))
     radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
-                                         k_trace, built, nee_on, live=count * m * width * height,
-                                         tables=tables)
+                                         k_trace, built, nee_on, live=count * m * tiles.size,
+                                         tables=tables, tiles=tiles, tile=tile)
     rejected = jnp.int32(0)
     if rec is not None:
         tree, rejected = _train(tree, training_data(rec, record_weight), k_splat, built, params)
-    return tree, film_ops.accumulate(film, radiance, count * m), tally, rejected
+    film = film_ops.accumulate(film, radiance, count * m, first_pixel=tile * tiles.size, block=tiles.size)
+    return tree, film, tally, rejected
 
 
 def _batch_size(num_pixels, spp_per_pass, max_paths, planned=None):
@@ -112,11 +122,19 @@ def _batch_size(num_pixels, spp_per_pass, max_paths, planned=None):
     return cap if planned is None else max(1, min(cap, planned))
 
 
+class _Estimate(NamedTuple):
+    """An iteration's estimates for the combination (`_iteration_estimates`)."""
+    image: jnp.ndarray       # [3, P]
+    variance: jnp.ndarray    # [3, P] variance of the image
+    samples: jnp.ndarray     # [P] samples per pixel
+    sigma2: jnp.ndarray      # [] σ², `combine.iteration_variance`
+
+
 def _iteration_estimates(film):
-    """An iteration's pixel estimates ``[3, P]``, their variance (sample variance / N) and
-    its variance estimate σ² (`combine.iteration_variance`)."""
-    return (film_ops.mean(film), film_ops.sample_variance(film) / jnp.maximum(film.samples, 1),
-            combine.iteration_variance(film))
+    """An iteration's `_Estimate`: pixel estimates, their variance (sample variance / N),
+    the samples per pixel and its variance estimate σ² (`combine.iteration_variance`)."""
+    return _Estimate(film_ops.mean(film), film_ops.sample_variance(film) / jnp.maximum(film.samples, 1),
+                     film.samples, combine.iteration_variance(film))
 
 
 def _tree_size(tree):
@@ -129,27 +147,35 @@ class _Compiled:
     the example arguments' shapes) and the seconds spent compiling kept apart from render
     time: `render_passes` for the learning and for the final iteration, refine and build,
     the sampling tables, an iteration's estimates, the tree's size and the combination of n
-    iterations."""
+    iterations. Compilation runs in a worker thread (`interrupt.in_thread`); before the
+    render starts, a `Stop` ends it with `interrupt.NothingRendered`."""
 
-    def __init__(self, scene, settings, params, tree, film, root, learning_size, final_size):
+    def __init__(self, scene, settings, params, tree, film, root, learning_size, final_size, tiles):
         self.scene, self.settings, self.params = scene, settings, params
         self.example = (tree, film, root)
         self.size = {True: learning_size, False: final_size}
+        self.tiles = tiles
         self.seconds = 0.0
+        self._stop = None
         self._functions = {}
 
     def _ahead(self, name, lowered):
         """The executable of ``lowered()`` (a `jax.stages.Lowered`), compiled once per ``name``."""
         if name not in self._functions:
-            t0 = time.perf_counter()
-            self._functions[name] = lowered().compile()
-            self.seconds += time.perf_counter() - t0
+            self._functions[name] = self._timed(lambda: lowered().compile())
         return self._functions[name]
 
-    def before_rendering(self, learning: bool, iterations):
+    def _timed(self, work):
+        t0 = time.perf_counter()
+        result = interrupt.in_thread(work, self._stop)
+        self.seconds += time.perf_counter() - t0
+        return result
+
+    def before_rendering(self, learning: bool, iterations, stop):
         """Compile what the render calls, before its clock starts: compiling while the device
         works would hide that work from the clock (compile time is subtracted). The
-        combination is compiled here when the number of ``iterations`` is known."""
+        combination is compiled here when the number of ``iterations`` it combines is known."""
+        self._stop = stop
         self.refinement()
         if learning:
             self.passes(learning=True)
@@ -158,16 +184,14 @@ class _Compiled:
         self.estimates()
         self.tree_size()
         if iterations is not None:
-            self.combination(iterations)
+            self.combination(iterations, self.params.sample_combination)
+        self._stop = None
 
     def refinement(self):
         """Compile refine and build (jitted, cached by JAX) on a refinement of the empty tree."""
-        t0 = time.perf_counter()
         params = self.params
-        refined, _ = refine.refine(self.example[0], 0, params.spp_per_pass, params.s_tree_threshold,
-                                   params.d_tree_threshold)
-        jax.block_until_ready(refine.build(refined))
-        self.seconds += time.perf_counter() - t0
+        self._timed(lambda: jax.block_until_ready(refine.build(refine.refine(
+            self.example[0], 0, params.spp_per_pass, params.s_tree_threshold, params.d_tree_threshold)[0])))
 
     def passes(self, learning: bool):
         """`render_passes` of a learning (vertex records kept) or the final iteration."""
@@ -175,8 +199,8 @@ class _Compiled:
         scene, (tree, film, root) = self.scene, self.example
         return self._ahead(("passes", learning), lambda: render_passes.lower(
             scene.arrays, settings, self.params, scene.width, scene.height, self.size[learning],
-            tree, jax.eval_shape(sdtree.sampling_tables, tree), film, root, np.int32(0), np.int32(1),
-            np.bool_(False), np.bool_(False), np.float32(1.0)))
+            self.tiles[learning], tree, jax.eval_shape(sdtree.sampling_tables, tree), film, root,
+            np.int32(0), np.int32(1), np.int32(0), np.bool_(False), np.bool_(False), np.float32(1.0)))
 
     def tables(self):
         """`sdtree.sampling_tables` of the tree."""
@@ -188,13 +212,20 @@ class _Compiled:
     def tree_size(self):
         return self._ahead("tree size", lambda: jax.jit(_tree_size).lower(self.example[0]))
 
-    def combination(self, n):
-        """`combine.combine` of n iterations' estimates (lists of ``[3, P]`` arrays)."""
-        pixels, mode = self.example[1].sum, self.params.sample_combination
-        stacked = lambda images, variances, spp, sigma2: combine.combine(
-            jnp.stack(images), jnp.stack(variances), spp, sigma2, mode)
-        return self._ahead(("combination", n), lambda: jax.jit(stacked).lower(
-            [pixels] * n, [pixels] * n, np.zeros(n, np.int32), np.zeros(n, np.float32)))
+    def combination(self, n, mode):
+        """`combine.combine` of n iterations' `_Estimate`s."""
+        film = self.example[1]
+        stacked = lambda estimates: combine.combine(
+            *(jnp.stack(field) for field in zip(*estimates)), mode)
+        example = _Estimate(film.sum, film.sum, film.samples, np.float32(0))
+        return self._ahead(("combination", n, mode), lambda: jax.jit(stacked).lower([example] * n))
+
+
+def _samples_taken(iterations, kept):
+    """Samples per pixel over all iterations ``[P]``: the kept iterations' counts plus the
+    spp of the older ones (complete, so the same in every pixel)."""
+    older = sum(it["spp"] for it in iterations[:len(iterations) - len(kept)])
+    return older + sum(np.asarray(e.samples) for e in kept)
 
 
 def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
@@ -207,36 +238,51 @@ def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
 
 
 def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="never", seed=0,
-               progress=None, tree_config=None):
-    """Render with the guided integrator (see `GuidedRender` for what it returns)."""
+               progress=None, tree_config=None, stop=None):
+    """Render with the guided integrator (see `GuidedRender` for what it returns).
+
+    When ``stop`` (an `interrupt.Stop`) is set, or a time budget runs out before the final
+    iteration, the render ends with what it has: the completed iterations and the running
+    one's samples, combined by inverse variance per pixel, and the stats say ``partial``.
+    """
     if nee not in ("never", "always", "kickstart"):
         raise JaxppgError(f"nee {nee!r}: choose never, always or kickstart")
+    stop = stop if stop is not None else interrupt.Stop()
     base = path_settings(scene, "never" if nee == "never" else "always")
     settings = base._replace(record_vertices=recorded_vertices(base, params))
     spp = sample_budget(scene, spp, seconds)
     width, height = scene.width, scene.height
-    m = params.spp_per_pass
+    num_pixels, m = width * height, params.spp_per_pass
     config = tree_config or sdtree.SDTreeConfig()
+    tiles = {True: tile_ops.tiles_for(num_pixels, m, MAX_LEARNING_PATHS),
+             False: tile_ops.tiles_for(num_pixels, m, MAX_PATHS_PER_LAUNCH)}
+    tree_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(
+        jax.eval_shape(lambda: sdtree.new(scene.bbox_min, scene.bbox_max, config))))
+    memory.check_fits(scene, memory.guided_bytes(num_pixels, MAX_PATHS_PER_LAUNCH, tree_bytes,
+                                                 combine.INVERSEVAR_ITERATIONS))
     tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
     root = jax.random.key(seed)
-    film = film_ops.empty_film(width * height)
+    film = film_ops.empty_film(num_pixels)
 
     plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
     total_passes = None if plan is None else sum(plan)
     compiled = _Compiled(scene, settings, params, tree, film, root,
-                         _batch_size(width * height, m, MAX_LEARNING_PATHS,
+                         _batch_size(num_pixels, m, MAX_LEARNING_PATHS,
                                      None if plan is None else max(plan[:-1], default=1)),
-                         _batch_size(width * height, m, MAX_PATHS_PER_LAUNCH,
-                                     None if plan is None else plan[-1]))
+                         _batch_size(num_pixels, m, MAX_PATHS_PER_LAUNCH,
+                                     None if plan is None else plan[-1]), tiles)
     compiled.before_rendering(learning=plan is None or len(plan) > 1,
-                              iterations=None if plan is None else len(plan))
+                              iterations=None if plan is None else min(len(plan), combine.INVERSEVAR_ITERATIONS),
+                              stop=stop)
     bar = progress if progress is not None else Progress(None if plan is None else total_passes * m, seconds)
-    images, image_variances, spps, variances, iterations = [], [], [], [], []
-    done_passes, rays, rejected, k = 0, 0, [], 0
+    # the latest iterations' estimates (those the combination can weight), σ² of all
+    kept = collections.deque(maxlen=combine.INVERSEVAR_ITERATIONS)
+    variances, iterations = [], []
+    done_passes, rays, rejected, rejected_samples, k, cut = 0, 0, [], 0, 0, None
     t_start, compiled_before = time.perf_counter(), compiled.seconds
     elapsed = lambda: time.perf_counter() - t_start - (compiled.seconds - compiled_before)
     kickstart_passes = KICKSTART_SPP // m if nee == "kickstart" else 0
-    while True:
+    while cut is None:
         if plan is not None:
             passes, final = plan[k], k == len(plan) - 1
         else:
@@ -249,15 +295,19 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         tree, refine_stats = refine.refine(tree, k, m, params.s_tree_threshold, params.d_tree_threshold)
         built = np.bool_(k > 0)
         tables = compiled.tables()(tree)
-        film = film_ops.empty_film(width * height)
+        film = film_ops.empty_film(num_pixels)
+        batch_tiles = tiles[not final]
         tallies, p = [], 0
+
+        def time_spent():
+            return seconds is not None and elapsed() >= seconds
 
         def more():
             if final and plan is None:
-                return p == 0 or elapsed() < seconds
+                return p == 0 or not time_spent()
             return p < passes
 
-        while more():
+        while cut is None and more():
             # a batch's passes share NEE on/off (kickstart) and, learning, the α they sample with
             nee_on = nee == "always" or done_passes < kickstart_passes
             step = compiled.size[not final]
@@ -266,29 +316,39 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             if 0 < kickstart_passes - done_passes:
                 step = min(step, kickstart_passes - done_passes)
             record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
-            tree, film, tally, rej = compiled.passes(not final)(
-                scene.arrays, tree, tables, film, root, np.int32(done_passes), np.int32(step), built,
-                np.bool_(nee_on), np.float32(record_weight))
-            if final and (plan is None or bar.enabled):
-                film.samples.block_until_ready()   # the time check needs the work done
-            rejected.append(rej)
-            tallies.append(tally)
-            p += step
-            done_passes += step
-            bar.update(done_passes * m)
-        if not final:
+            for tile in range(batch_tiles.count):
+                if stop:
+                    cut = stop.reason
+                elif time_spent() and not final:
+                    cut = "time budget"
+                if cut is not None or (final and p > 0 and time_spent()):
+                    break
+                tree, launched, tally, rej = compiled.passes(not final)(
+                    scene.arrays, tree, tables, film, root, np.int32(done_passes), np.int32(step),
+                    np.int32(tile), built, np.bool_(nee_on), np.float32(record_weight))
+                if not interrupt.wait(launched.samples, stop):
+                    cut = stop.reason
+                    break
+                film = launched
+                rejected.append(rej)
+                tallies.append(tally)
+            if cut is None:
+                p += step
+                done_passes += step
+                bar.update(done_passes * m)
+        if not tallies:
+            break
+        if not final and cut is None:
             tree = refine.build(tree)
-        image, image_variance, sigma2 = compiled.estimates()(film)
-        images.append(image)
-        image_variances.append(image_variance)
-        spps.append(int(film.samples))
-        variances.append(float(sigma2))
+        kept.append(compiled.estimates()(film))
+        variances.append(float(kept[-1].sigma2))
         leaves, nodes = map(int, compiled.tree_size()(tree))
         rays += sum(int(t.rays) for t in tallies)
+        rejected_samples += int(film.rejected)
         alpha_count = sum(int(t.vertices) for t in tallies)
         alpha_sum = sum(float(t.alpha_sum) for t in tallies)
         iter_seconds = time.perf_counter() - t_iter - (compiled.seconds - compile_before)
-        iterations.append({"spp": spps[-1], "seconds": iter_seconds,
+        iterations.append({"spp": int(np.asarray(film.samples).min()), "seconds": iter_seconds,
                            "variance": variances[-1] if np.isfinite(variances[-1]) else None,
                            "mean_bsdf_fraction": alpha_sum / alpha_count if alpha_count else None,
                            "stree_leaves": leaves, "dtree_nodes": nodes,
@@ -301,16 +361,23 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             left = sum(plan[k:])
             if schedule.stop_learning(variances, plan[:k], left):
                 plan = plan[:k] + [left]
-    image, variance, weights = compiled.combination(len(images))(
-        images, image_variances, np.asarray(spps, np.int32), np.asarray(variances, np.float32))
+    if not kept:
+        raise interrupt.NothingRendered(cut)
+    # a render cut short combines what it has by inverse variance, whatever the mode
+    mode = params.sample_combination if cut is None else "inversevar"
+    combination = interrupt.in_thread(lambda: compiled.combination(len(kept), mode))
+    image, variance, weights = combination(list(kept))
     jax.block_until_ready((image, variance))
     render_seconds = elapsed()
     bar.close()
-    for it, w in zip(iterations, np.asarray(weights)):
-        it["weight"] = float(w)
-    stats = run_stats(scene, "ppg", settings, done_passes * m, compiled.seconds, render_seconds,
-                      nee, seed, rays)
-    stats.update(rejected_records=sum(int(r) for r in rejected), iterations=iterations,
+    weights = np.asarray(weights).mean(axis=1)
+    for i, it in enumerate(iterations):
+        j = i - (len(iterations) - len(kept))
+        it["weight"] = float(weights[j]) if j >= 0 else 0.0
+    stats = run_stats(scene, "ppg", settings, _samples_taken(iterations, kept), spp, cut, compiled.seconds,
+                      render_seconds, nee, seed, rays)
+    stats.update(rejected_samples=rejected_samples, rejected_records=sum(int(r) for r in rejected),
+                 iterations=iterations,
                  parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
     as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, width, height)), posinf=0.0)
     return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=tree)

@@ -1,19 +1,22 @@
 """Rendering a scene with the path tracer: launches of m samples per pixel, timing, stats.
 
 Each launch traces m·P paths (P pixels, m the largest divisor of the spp budget with
-m·P ≤ `MAX_PATHS_PER_LAUNCH`) in one compiled call, so the program is compiled once per
-scene and configuration; compile time is measured apart from render time (nothing is
-compiled inside the timed loop: each launch's key is folded in the compiled call).
+m·P ≤ `MAX_PATHS_PER_LAUNCH`) in one compiled call, or, when P alone exceeds that, one
+sample for each pixel of one tile (`jaxppg.render.tiles`); the program is compiled once per
+scene and configuration, and compile time is measured apart from render time (nothing is
+compiled inside the timed loop: each launch's key is folded in the compiled call). The loop
+waits for each launch while watching its `interrupt.Stop`.
 """
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .. import vecmath
 from ..errors import JaxppgError
 from . import film as film_ops
+from . import interrupt, memory
+from . import tiles as tile_ops
 from .camera import generate_rays
 from .path import PathSettings, trace
 from .progress import Progress
@@ -23,7 +26,8 @@ NEE_MODES = ("never", "always", "kickstart")
 
 
 def samples_per_launch(num_pixels: int, spp: int | None) -> int:
-    """Largest m dividing ``spp`` (any power of two for a time budget) with m·P ≤ the cap."""
+    """Largest m dividing ``spp`` (any power of two for a time budget) with m·P ≤ the cap
+    (1 when P alone exceeds it: the image is then traced in tiles)."""
     cap = max(1, MAX_PATHS_PER_LAUNCH // num_pixels)
     if spp is None:
         return 1 << (cap.bit_length() - 1)
@@ -47,19 +51,18 @@ def path_settings(scene, nee: str) -> PathSettings:
                         nee=nee == "always")
 
 
-def _launch(arrays, settings, width, height, m, film, root, launch):
-    """Launch number ``launch``: m samples per pixel with the key fold_in(root, launch)."""
-    key = jax.random.fold_in(root, launch)
-    num_pixels = width * height
-    pixel = jnp.arange(m * num_pixels, dtype=jnp.int32) % num_pixels
-    k_jitter, k_trace = jax.random.split(key)
+def _launch(arrays, settings, width, height, m, tiles, film, root, launch, tile):
+    """Launch number ``launch`` on tile ``tile``: m samples for each of its pixels."""
+    k_jitter, k_trace = jax.random.split(tile_ops.launch_key(tiles, root, launch, tile))
+    pixel = tile_ops.pixel_indices(tiles, tile, m)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      vecmath.uniform(k_jitter, (2, m * num_pixels)))
+                                      vecmath.uniform(k_jitter, (2, pixel.shape[0])))
     radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction)
-    return film_ops.accumulate(film, radiance), tally.rays
+    return (film_ops.accumulate(film, radiance, first_pixel=tile * tiles.size, block=tiles.size),
+            tally.rays)
 
 
-_launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4))
+_launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4, 5))
 
 
 def sample_budget(scene, spp, seconds):
@@ -70,13 +73,18 @@ def sample_budget(scene, spp, seconds):
     return spp
 
 
-def run_stats(scene, integrator, settings, spp, compile_seconds, render_seconds, nee, seed, rays):
-    """The stats JSON fields common to both integrators (README.md, "Rendering")."""
+def run_stats(scene, integrator, settings, samples, requested_spp, stop_reason, compile_seconds,
+              render_seconds, nee, seed, rays):
+    """The stats JSON fields common to both integrators (README.md, "Rendering").
+    ``samples``: samples per pixel taken ``[P]``; ``requested_spp``: the spp budget (None for
+    a time budget); ``stop_reason``: why the render ended early (None when it did not)."""
     return {
-        "scene": scene.description.path, "integrator": integrator, "spp": spp,
+        "scene": scene.description.path, "integrator": integrator, "spp": int(samples.min()),
+        "spp_requested": requested_spp, "partial": stop_reason is not None,
+        "partial_reason": stop_reason,
         "width": scene.width, "height": scene.height, "compile_seconds": compile_seconds,
-        "render_seconds": render_seconds,
-        "paths_per_second": spp * scene.width * scene.height / max(render_seconds, 1e-9),
+        "render_seconds": render_seconds, "paths": int(samples.sum(dtype=np.int64)),
+        "paths_per_second": float(samples.sum(dtype=np.float64)) / max(render_seconds, 1e-9),
         "device": device_name(), "nee": nee, "seed": seed, "max_depth": settings.max_depth,
         "rr_depth": settings.rr_depth, "rays": rays, "triangles": scene.num_triangles,
     }
@@ -87,42 +95,51 @@ def device_name() -> str:
     return f"{dev.platform}:{dev.device_kind}"
 
 
-def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=None):
-    """Render with the ``path`` integrator. Returns ``(image [H, W, 3] float32, stats)``.
+def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=None, stop=None):
+    """Render with the ``path`` integrator. Returns ``(image [H, W, 3] float32, stats, film)``.
 
     Exactly one of ``spp`` (samples per pixel) and ``seconds`` (a time budget) is used;
-    with neither, the scene's sampler ``sample_count``.
+    with neither, the scene's sampler ``sample_count``. When ``stop`` (an
+    `interrupt.Stop`) is set, the render ends with the launches completed so far.
     """
+    stop = stop if stop is not None else interrupt.Stop()
     settings = path_settings(scene, nee)
     spp = sample_budget(scene, spp, seconds)
     width, height = scene.width, scene.height
     m = samples_per_launch(width * height, None if seconds is not None else spp)
+    tiles = tile_ops.tiles_for(width * height, m, MAX_PATHS_PER_LAUNCH)
+    memory.check_fits(scene, memory.path_bytes(width * height, m * tiles.size))
     film = film_ops.empty_film(width * height)
     root = jax.random.key(seed)
 
     t0 = time.perf_counter()
-    compiled = _launch_jit.lower(scene.arrays, settings, width, height, m, film, root, np.int32(0)).compile()
+    compiled = interrupt.in_thread(lambda: _launch_jit.lower(
+        scene.arrays, settings, width, height, m, tiles, film, root, np.int32(0), np.int32(0)).compile(), stop)
     compile_seconds = time.perf_counter() - t0
 
     bar = progress if progress is not None else Progress(spp, seconds)
     t0 = time.perf_counter()
     launches, rays = 0, []
-    while True:
-        if seconds is None and launches * m >= spp:
+    while not stop:
+        sample_batch, tile = divmod(launches, tiles.count)
+        if seconds is None and sample_batch * m >= spp:
             break
         if seconds is not None and launches > 0 and time.perf_counter() - t0 >= seconds:
             break
-        film, launch_rays = compiled(scene.arrays, film, root, np.int32(launches))
+        launched, launch_rays = compiled(scene.arrays, film, root, np.int32(sample_batch), np.int32(tile))
+        if not interrupt.wait(launched.samples, stop):
+            break
+        film = launched
         rays.append(launch_rays)
         launches += 1
-        if bar.enabled or seconds is not None:
-            film.samples.block_until_ready()
-        bar.update(launches * m)
-    jax.block_until_ready(film)
+        bar.update(launches // tiles.count * m)
+    if launches == 0:
+        raise interrupt.NothingRendered(stop.reason)
     render_seconds = time.perf_counter() - t0
     bar.close()
-    stats = run_stats(scene, "path", settings, launches * m, compile_seconds, render_seconds,
-                      nee, seed, int(sum(int(r) for r in rays)))
+    samples = np.asarray(film.samples)
+    stats = run_stats(scene, "path", settings, samples, spp, stop.reason, compile_seconds,
+                      render_seconds, nee, seed, int(sum(int(r) for r in rays)))
     image = np.asarray(film_ops.to_image(film_ops.mean(film), width, height))
     stats["rejected_samples"] = int(film.rejected)
     return image, stats, film
