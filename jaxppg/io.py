@@ -106,11 +106,18 @@ def read_exr(path):
     return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], axis=-1)
 
 
+PREVIEW_ROWS = 256     # rows tonemapped at a time: the float64 temporaries stay small
+
+
 def srgb_preview(image, exposure=0.0):
     """Linear RGB → 8-bit sRGB (clamped, IEC 61966-2-1 transfer curve), after 2^exposure."""
-    x = np.clip(np.nan_to_num(np.asarray(image, np.float64) * 2.0 ** exposure), 0.0, 1.0)
-    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.round(srgb * 255).astype(np.uint8)
+    image = np.asarray(image)
+    out = np.empty(image.shape, np.uint8)
+    for row in range(0, image.shape[0], PREVIEW_ROWS):
+        x = np.clip(np.nan_to_num(image[row:row + PREVIEW_ROWS].astype(np.float64) * 2.0 ** exposure), 0.0, 1.0)
+        srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+        out[row:row + PREVIEW_ROWS] = np.round(srgb * 255)
+    return out
 
 
 def write_png(path, image, exposure=0.0):

@@ -49,8 +49,8 @@ def _watch(argv, interval=0.5):
 @pytest.mark.slow
 def test_an_8k_image_renders_within_the_memory_bound(tmp_path):
     """8192² pixels at 1 spp (256 tiles of 2^18 paths): the image is complete and finite and
-    the process's peak RSS stays within `memory.path_bytes` plus the baseline (tracing every
-    pixel at once would need ~30 GB)."""
+    the process's peak RSS stays within `memory.path_bytes` plus the baseline (a launch of
+    every pixel at once, or the preview tonemapped in float64 at once, would exceed it)."""
     out = tmp_path / "big.exr"
     status, stderr, samples = _watch([sys.executable, "-m", "jaxppg.cli", "render", "--set", "res=8192",
                                       "--spp", "1", "--out", str(out), "--stats", str(tmp_path / "s.json")])

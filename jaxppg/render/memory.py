@@ -19,9 +19,10 @@ from . import film as film_ops
 # compiled launch on the bundled scenes, with a margin.
 BYTES_PER_PATH = 1024
 BYTES_PER_GUIDED_PATH = 4096
-# Host bytes per pixel when the outputs are written: the [H, W, 3] float32 image, its float64
-# tonemapping intermediate and the 8-bit preview.
-OUTPUT_BYTES_PER_PIXEL = 3 * 4 + 3 * 8 + 3
+# Bytes per pixel of the image at the end: the pixel means and their [H, W, 3] transpose on
+# the device, the host image, the EXR writer's copy of it and the 8-bit preview (tonemapped
+# a few rows at a time).
+OUTPUT_BYTES_PER_PIXEL = 2 * 3 * 4 + 3 * 4 + 3 * 4 + 3
 
 
 def path_bytes(num_pixels: int, paths_per_launch: int) -> int:
