@@ -8,8 +8,11 @@ import time
 import numpy as np
 import pytest
 
+import jaxppg
 from jaxppg import io
 from jaxppg.render import memory
+
+from estimates import bonferroni_z, render_with_variance, z_scores
 
 # The peak a path render may reach beyond `memory.path_bytes`: the Python process, JAX and
 # the scene (measured ~0.6 GB on the CPU), with a margin.
@@ -61,10 +64,16 @@ def test_an_8k_image_renders_within_the_memory_bound(tmp_path):
     assert peak < bound
     stats = json.loads((tmp_path / "s.json").read_text())
     assert stats["spp"] == 1 and stats["paths"] == 8192 ** 2 and not stats["partial"]
-    image = io.read_exr(out)
+    image = io.read_exr(out).astype(np.float64)
     assert image.shape == (8192, 8192, 3) and np.all(np.isfinite(image))
-    # every tile was traced: no row of the image is black
-    assert np.all(image.mean(axis=(1, 2)) > 0)
+    # Every tile was traced once: 512² blocks of the image (262144 samples each, spread
+    # uniformly over the block) agree with a 16² render of the scene. A tile is 32 rows, so
+    # a lost or doubled one shifts its block row by 1/16, many standard errors.
+    blocks = image.reshape(16, 512, 16, 512, 3)
+    mean, var = blocks.mean(axis=(1, 3)), blocks.var(axis=(1, 3), ddof=1) / 512 ** 2
+    reference, reference_var, _ = render_with_variance(jaxppg.load_scene(None, res="16"), spp=1024, seed=5)
+    z = z_scores(mean, var, reference, reference_var)
+    assert np.max(np.abs(z)) < bonferroni_z(z.size), np.max(np.abs(z))
 
 
 @pytest.mark.slow

@@ -555,10 +555,10 @@ def test_mesh_file_errors(tmp_path):
         "garbage.ply", "cannot read mesh file")
     (tmp_path / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     bad(tmp_path, '<shape type="obj" id="n">\n<string name="filename" value="nan.obj"/></shape>',
-        'id="n"', "NaN or Inf", '<shape type="obj" id="n">')
+        "nan.obj", "nan.obj: 1 vertex position(s) are NaN, Inf")
     write_binary_ply(tmp_path / "inf.ply", [(0, 0, 0), (np.inf, 0, 0), (0, 1, 0)], [(0, 1, 2)])
     bad(tmp_path, '<shape type="ply" id="i">\n<string name="filename" value="inf.ply"/></shape>',
-        'id="i"', "NaN or Inf")
+        "inf.ply", "inf.ply: 1 vertex position(s) are NaN, Inf")
 
 
 def test_emitter_errors(tmp_path):
@@ -587,6 +587,245 @@ def test_sensor_errors(tmp_path):
         sensor=SENSOR.replace("<film", '<string name="fov_axis" value="z"/>\n<film'))
     bad(tmp_path, "", "width", "'width' must be positive",
         sensor=SENSOR.replace('name="width" value="32"', 'name="width" value="0"'))
+
+
+# --- hostile input: corrupt meshes, numbers float32 cannot hold, degenerate cameras -------
+
+TRIANGLE_PLY = ply_text(False)
+PLY_FACES = "3 0 1 2\n3 0 2 3\n3 3 2 4\n"
+TRIANGLE_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+
+
+def binary_ply_bytes(tmp_path, positions, faces):
+    write_binary_ply(tmp_path / "b.ply", positions, faces)
+    return (tmp_path / "b.ply").read_bytes()
+
+
+def mesh_error(tmp_path, name, data, *fragments):
+    """A shape reading ``name`` (holding ``data``) fails naming the file at its element."""
+    (tmp_path / name).write_bytes(data if isinstance(data, bytes) else data.encode())
+    body = (f'<shape type="{name.rsplit(".", 1)[1]}">\n<string name="filename" value="{name}"/>'
+            '</shape>')
+    return bad(tmp_path, body, f'value="{name}"', f"cannot read mesh file {tmp_path / name}: ",
+               *fragments)
+
+
+@pytest.mark.parametrize("name, data, fragment", [
+    ("garbage.obj", np.random.default_rng(1).bytes(2000), "no faces"),
+    ("words.obj", "This is not a mesh.\nIt has no vertices or faces.\n", "no faces"),
+    ("points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces"),
+    ("beyond.obj", TRIANGLE_OBJ.replace("f 1 2 3", "f 1 2 4"), "missing vertex"),
+    ("before.obj", TRIANGLE_OBJ.replace("f 1 2 3", "f -1 -2 -4"), "missing vertex"),
+    ("huge.obj", TRIANGLE_OBJ.replace("v 1 0 0", "v 1e39 0 0"), "beyond float32's range"),
+    ("infinite.obj", TRIANGLE_OBJ.replace("v 1 0 0", "v 1 -inf 0"), "NaN, Inf"),
+    ("text.ply", "ply? no, plain text\n", "not a PLY file"),
+    ("garbage.ply", b"ply\n" + np.random.default_rng(2).bytes(500), "PLY"),
+    ("truncated.ply", TRIANGLE_PLY[:-12], "truncated"),
+    ("trailing.ply", TRIANGLE_PLY + "3 0 1 2\n", "trailing content"),
+    ("nofaces.ply", TRIANGLE_PLY.replace("face 3", "face 0").replace(PLY_FACES, ""), "no faces"),
+    ("beyond.ply", TRIANGLE_PLY.replace("3 3 2 4", "3 3 2 5"), "does not exist"),
+    ("negative.ply", TRIANGLE_PLY.replace("3 3 2 4", "3 3 2 -1"), "does not exist"),
+    ("fraction.ply", TRIANGLE_PLY.replace("3 3 2 4", "3 3 2 3.5"), "fractional"),
+    ("mixed.ply", TRIANGLE_PLY.replace("3 3 2 4", "4 3 2 4 1"), "rows of different lengths"),
+    ("huge.ply", TRIANGLE_PLY.replace("0.5 2 -0.3", "0.5 2e39 -0.3"), "beyond float32's range"),
+    ("badtype.ply", TRIANGLE_PLY.replace("property float z", "property real z"),
+     'unexpected PLY header line "property real z"'),
+])
+def test_corrupt_mesh_files_are_errors(tmp_path, name, data, fragment):
+    mesh_error(tmp_path, name, data, fragment)
+
+
+def test_corrupt_binary_ply_is_an_error(tmp_path):
+    data = binary_ply_bytes(tmp_path, [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1, 2)])
+    mesh_error(tmp_path, "cut.ply", data[:-5], "truncated")
+    mesh_error(tmp_path, "far.ply", binary_ply_bytes(tmp_path, [(0, 0, 0), (1, 0, 0)], [(0, 1, 2)]),
+               "does not exist")
+
+
+def test_ply_polygons_are_fans_in_either_byte_order(tmp_path):
+    quads = TRIANGLE_PLY.replace("face 3", "face 1").replace(PLY_FACES, "4 0 1 2 3\n")
+    (tmp_path / "quad.ply").write_text(quads)
+    positions = [(0, 0, 0), (2, 0, 0), (0, 3, 0)]
+    header = ("ply\nformat binary_big_endian 1.0\nelement vertex 3\nproperty double x\n"
+              "property double y\nproperty double z\nelement face 1\n"
+              "property list uchar uint vertex_indices\nend_header\n")
+    (tmp_path / "be.ply").write_bytes(header.encode() + struct.pack(">9d", *np.ravel(positions))
+                                      + struct.pack(">B3I", 3, 0, 1, 2))
+    d = load_quiet(write_scene(tmp_path, '<shape type="ply"><string name="filename" '
+                               'value="quad.ply"/></shape><shape type="ply"><string '
+                               'name="filename" value="be.ply"/></shape>'))
+    np.testing.assert_allclose(np.stack([d.p0, d.p1, d.p2], 1)[:2, :, :2],
+                               [[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]])
+    np.testing.assert_allclose([d.p0[2], d.p1[2], d.p2[2]], positions)
+
+
+@pytest.mark.parametrize("body, marker, fragment", [
+    ('<emitter type="constant">\n<rgb name="radiance" value="1e39, 1, 1"/></emitter>',
+     'name="radiance"', 'value "1e39" is beyond'),
+    ('<shape type="cube"><emitter type="area">\n<spectrum name="radiance" value="-1e39"/>'
+     '</emitter></shape>', 'name="radiance"', 'value "-1e39" is beyond'),
+    ('<shape type="cube"><bsdf type="diffuse">\n<rgb name="reflectance" value="1e400"/></bsdf>'
+     '</shape>', 'name="reflectance"', 'value "1e400" is beyond'),
+    ('<shape type="rectangle"><transform name="to_world">\n<translate x="1" y="4e38"/>'
+     '</transform></shape>', "<translate", 'y "4e38" is beyond'),
+    ('<shape type="rectangle"><transform name="to_world">\n<lookat origin="1e39, 0, 0" '
+     'target="0, 0, 0"/></transform></shape>', "<lookat", 'origin "1e39" is beyond'),
+])
+def test_numbers_beyond_float32_are_errors(tmp_path, body, marker, fragment):
+    bad(tmp_path, body, marker, fragment, "float32's range (±3.4e38)")
+
+
+@pytest.mark.parametrize("value, fragment", [
+    ("inf", "must be finite"), ("-Infinity", "must be finite"), ("nan", "must be finite"),
+    ("1_0", "could not parse"), ("\u0661\u0662", "could not parse"), ("0x1p3", "could not parse"),
+])
+def test_float_spellings_python_accepts_and_mitsuba_does_not(tmp_path, value, fragment):
+    bad(tmp_path, '<shape type="cube"><bsdf type="dielectric">\n'
+                  f'<float name="int_ior" value="{value}"/></bsdf></shape>', "int_ior", fragment)
+
+
+@pytest.mark.parametrize("value", ["9223372036854775808", "-9223372036854775809", "9" * 5000])
+def test_integers_beyond_64_bits_are_errors(tmp_path, value):
+    bad(tmp_path, f'<integrator type="path">\n<integer name="max_depth" value="{value}"/>'
+                  '</integrator>', "max_depth", "beyond the 64-bit range")
+
+
+def test_transforms_that_overflow_float32_are_errors(tmp_path):
+    bad(tmp_path, rect_ops('<scale value="1e30"/><scale value="1e30"/>'), "<transform",
+        "composed matrix is not finite in float32")
+    with pytest.warns(UserWarning, match="not unit length"):
+        bad(tmp_path, rect_ops('<rotate x="1e20" angle="30"/>'), "<transform",
+            "composed matrix is not finite in float32")
+
+
+def camera(tmp_path, ops, **film):
+    size = {"width": 32, "height": 24, **film}
+    sensor = (SENSOR.replace('value="32"', f'value="{size["width"]}"')
+              .replace('value="24"', f'value="{size["height"]}"')
+              .replace("<film", f'<transform name="to_world">\n{ops}\n</transform><film'))
+    return write_scene(tmp_path, '<shape type="cube"/>', sensor=sensor)
+
+
+@pytest.mark.parametrize("ops", [
+    '<scale value="0"/><lookat origin="0, 0, 5" target="0, 0, 0"/>',
+    '<lookat origin="0, 0, 5" target="0, 0, 0"/><scale value="2"/>',
+    '<scale x="1" y="1" z="1.01"/>',
+    '<matrix value="1 0 0 0  0 1 0 0  0 0 0 0  0 0 0 1"/>',
+    '<matrix value="1 0.5 0 0  0 1 0 0  0 0 1 0  0 0 0 1"/>',
+])
+def test_camera_that_scales_or_is_singular_is_an_error(tmp_path, ops):
+    path = camera(tmp_path, ops)
+    expect_error(path, '<transform name="to_world">', "the sensor's to_world scales, shears "
+                                                      "or is singular")
+
+
+def test_camera_transforms_are_refused_and_accepted_as_in_mitsuba(tmp_path, mi):
+    mirrored = camera(tmp_path, '<scale x="-1"/><lookat origin="1, 2, 3" target="0, 0, 0"/>')
+    d = load_quiet(mirrored)
+    np.testing.assert_allclose(d.camera.to_world, np.array(
+        mi.traverse(mi.load_file(str(mirrored)))["cam.to_world"].matrix), atol=1e-6)
+    scaled = camera(tmp_path, '<scale value="2"/>')
+    with pytest.raises(Exception, match="Scale factors in the camera-to-world"):
+        mi.load_file(str(scaled))
+    with pytest.raises(SceneError, match="to_world scales"):
+        load_description(scaled)
+
+
+@pytest.mark.parametrize("ops, fragment", [
+    ('<lookat origin="1, 2, 3" target="1, 2, 3"/>', "origin and target coincide"),
+    ('<lookat origin="0, 0, 0" target="0, 0, 5" up="0, 0, 1"/>', "parallel"),
+    ('<lookat origin="0, 0, 0" target="0.1, 0.2, 0.3" up="1, 2, 3"/>', "parallel"),
+    ('<lookat origin="0, 0, 0" target="0, 0, 5" up="0, 0, 0"/>', "zero or parallel"),
+])
+def test_degenerate_lookat_is_an_error(tmp_path, ops, fragment):
+    expect_error(camera(tmp_path, ops), "<lookat", fragment)
+
+
+@pytest.mark.parametrize("fov", ["0", "-10", "180", "200"])
+def test_fov_outside_0_180_is_an_error(tmp_path, fov):
+    path = write_scene(tmp_path, "", sensor=SENSOR.replace('value="45"', f'value="{fov}"'))
+    expect_error(path, 'name="fov"', "'fov' must be in (0, 180)")
+
+
+def test_film_beyond_the_renderers_pixel_count_is_an_error(tmp_path):
+    expect_error(camera(tmp_path, "", width=65536, height=65536), "<film",
+                 "65536×65536 pixels is beyond")
+    expect_error(camera(tmp_path, "", height=0), "height", "'height' must be positive")
+
+
+# --- hostile input: the renderer's float32 limits, odd XML --------------------------------
+
+def test_world_beyond_float32_squared_distances_is_an_error(tmp_path):
+    bad(tmp_path, '<shape type="cube" id="huge">\n<transform name="to_world"><scale value="1e30"/>'
+                  '</transform></shape>', 'id="huge"', "beyond ±1e+18", "squared distances")
+    bad(tmp_path, '<shape type="cube" id="far">\n<transform name="to_world"><scale value="1e38"/>'
+                  '<translate x="3e38"/></transform></shape>', 'id="far"', "NaN, Inf or beyond")
+    expect_error(camera(tmp_path, '<translate x="1e19"/>'), "<transform", "beyond ±1e+18")
+
+
+def test_tiny_triangles_are_degenerate_and_tiny_transforms_turn_normals(tmp_path):
+    from jaxppg.render.scene import build_scene
+    (tmp_path / "n.obj").write_text(OBJ_NORMALS)
+    path = write_scene(tmp_path, '<shape type="cube" id="speck"><transform name="to_world">'
+                                 '<scale value="1e-20"/></transform></shape><shape type="obj">'
+                                 '<string name="filename" value="n.obj"/><transform '
+                                 'name="to_world"><scale value="1e-186"/></transform></shape>'
+                                 '<shape type="rectangle"/>')
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        warnings.simplefilter("error", RuntimeWarning)
+        d = load_description(path)
+        build_scene(d)
+    assert len(d.p0) == 2
+    assert any('id="speck">: dropped 12 degenerate' in str(w.message) for w in caught)
+
+
+def test_bright_environment_in_a_large_scene_loads_without_numpy_warnings(tmp_path):
+    from jaxppg.render.scene import build_scene
+    path = write_scene(tmp_path, '<shape type="cube"><transform name="to_world"><scale '
+                                 'value="1e17"/></transform></shape><emitter type="constant">'
+                                 '<rgb name="radiance" value="1e30"/></emitter>')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        scene = build_scene(load_description(path))
+    assert np.isfinite(float(scene.arrays.lights.env_pmf))
+
+
+@pytest.mark.parametrize("encoding", ["foo", "shift_jis", "rot13", "idna"])
+def test_unsupported_xml_encoding_is_an_error(tmp_path, encoding):
+    path = tmp_path / "enc.xml"
+    path.write_text(f'<?xml version="1.0" encoding="{encoding}"?>\n<scene version="3.0.0"/>')
+    with pytest.raises(SceneError, match=r"enc.xml:1: unsupported XML encoding"):
+        load_description(path)
+
+
+def test_deep_nesting_is_an_error(tmp_path):
+    depth = 1200
+    body = ('<shape type="cube">' + '<bsdf type="twosided">' * depth + '<bsdf type="diffuse"/>'
+            + "</bsdf>" * depth + "</shape>")
+    bad(tmp_path, body, "<shape", "nested more than 100 deep")
+
+
+def test_signalling_nan_in_a_binary_ply_is_an_error_without_numpy_warnings(tmp_path):
+    data = binary_ply_bytes(tmp_path, [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [(0, 1, 2)])
+    at = data.index(b"end_header\n") + len(b"end_header\n") + 12     # the second vertex's x
+    data = data[:at] + struct.pack("<I", 0x7F800001) + data[at + 4:]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        mesh_error(tmp_path, "snan.ply", data, "1 vertex position(s) are NaN")
+
+
+@pytest.mark.parametrize("name", ["max_depth", "rr_depth"])
+def test_integers_plugins_read_in_32_bits_are_bounded_as_in_mitsuba(tmp_path, name):
+    bad(tmp_path, f'<integrator type="path">\n<integer name="{name}" value="2147483648"/>'
+                  '</integrator>', name, f"parameter '{name}' is beyond the 32-bit range")
+
+
+def test_messages_quoting_line_breaks_stay_on_one_line(tmp_path):
+    message = bad(tmp_path, '<shape type="cube"><bsdf type="dielectric">\n<float '
+                            'name="int_ior" value="1&#10;2&#x2028;"/></bsdf></shape>', "int_ior",
+                  r'value "1\n2\u2028"')
+    assert len(message.splitlines()) == 1
 
 
 def test_emitting_shape_without_bsdf_reflects_nothing_as_in_mitsuba(tmp_path):

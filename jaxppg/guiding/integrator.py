@@ -319,8 +319,8 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             for tile in range(batch_tiles.count):
                 if stop:
                     cut = stop.reason
-                elif time_spent() and not final:
-                    cut = "time budget"
+                elif time_spent() and not final and done_passes > 0:
+                    cut = "time budget"     # a learning iteration ran past the budget
                 if cut is not None or (final and p > 0 and time_spent()):
                     break
                 tree, launched, tally, rej = compiled.passes(not final)(

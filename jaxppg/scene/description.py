@@ -15,7 +15,11 @@ The supported subset, with Mitsuba 3's names, defaults and meaning:
   ``guided_path`` (parameters kept as given).
 
 Anything else raises :class:`jaxppg.errors.SceneError` naming ``file:line: <element>``;
-harmless substitutions (a non-box pixel filter, another sampler) are warnings.
+harmless substitutions (a non-box pixel filter, another sampler) are warnings. What the
+renderer cannot hold is refused the same way: a number beyond float32 (an integer parameter
+beyond 32 bits), a corrupt mesh file or one without faces, a vertex or the camera beyond
+``shapes.WORLD_LIMIT``, a film beyond 2^31 − 1 pixels, and, as in Mitsuba 3, a sensor
+``to_world`` that scales (it may only rotate, mirror and translate).
 """
 import math
 import os
@@ -23,9 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import SceneError
 from ..render.bsdf import make_material
-from . import shapes
+from . import ply, shapes, transform
 from .xml import PROPERTY_TAGS, Context, Properties, parse, substitute_parameters
 
 
@@ -47,7 +50,8 @@ class IntegratorDescription:
 
 @dataclass
 class SceneDescription:
-    """World-space triangles ([T, 3] float32 each), materials, emitters, camera and settings.
+    """World-space triangles ([T, 3] float32 each), materials, emitters (radiance as given,
+    float64: ``area_radiance`` [E, 3], ``env_radiance`` [3] or None), camera and settings.
 
     The geometric normal of triangle i is ``normalize((p1 − p0) × (p2 − p0))`` (Mitsuba's
     ``si.n``, ``flip_normals`` included); ``n0..n2`` are unit shading normals; an area
@@ -93,6 +97,9 @@ def horizontal_fov(fov, axis, aspect):
         return math.degrees(2 * math.atan(half / math.sqrt(1 + 1 / aspect ** 2)))
     return fov
 
+
+# Pixels are numbered with int32 on the device.
+MAX_PIXELS = 2 ** 31 - 1
 
 # Mitsuba's perspective sensor without fov: a 50 mm lens on a 36×24 mm film, diagonal fov.
 _DEFAULT_FOV = math.degrees(2 * math.atan(math.hypot(36, 24) / (2 * 50)))
@@ -240,8 +247,8 @@ class _Loader:
             if not os.path.isfile(file):
                 raise self.error(where, f"mesh file not found: {file}")
             try:
-                mesh = (shapes.read_obj if kind == "obj" else shapes.read_ply)(file)
-            except Exception as e:  # any reader failure is a bad file
+                mesh = (shapes.read_obj if kind == "obj" else ply.read_ply)(file)
+            except (OSError, ValueError) as e:
                 raise self.error(where, f"cannot read mesh file {file}: {e}") from None
         else:
             raise self.error(node, f"unsupported shape type '{kind}' "
@@ -325,6 +332,9 @@ class _Loader:
             if value <= 0:
                 raise self.error(props.line_of(name), f"'{name}' must be positive")
             size.append(value)
+        if size[0] * size[1] > MAX_PIXELS:
+            raise self.error(node, f"a film of {size[0]}×{size[1]} pixels is beyond the "
+                                   f"renderer's {MAX_PIXELS} (2^31 − 1) pixels")
         for name in ("pixel_format", "component_format", "file_format"):
             props.get(name, "str")   # output is always RGB float32 EXR
         props.check_unused()
@@ -367,6 +377,13 @@ class _Loader:
         spp = self._sampler(children.get("sampler"))
         props = Properties(node, self.ctx)
         to_world = props.transform("to_world")
+        if not transform.orthonormality_error(to_world) <= 1e-3:
+            raise self.error(props.line_of("to_world"), "the sensor's to_world scales, shears or "
+                             "is singular; as in Mitsuba 3, a camera transform may only rotate, "
+                             "mirror and translate (lookat, rotate, translate)")
+        if not np.all(np.abs(to_world[:3, 3]) <= shapes.WORLD_LIMIT):
+            raise self.error(props.line_of("to_world"), "the sensor's to_world places it beyond "
+                             f"±{shapes.WORLD_LIMIT:g}")
         fov = props.get("fov", "float")
         axis = props.get("fov_axis", "str", "x").lower()
         if axis not in ("x", "y", "diagonal", "smaller", "larger"):
@@ -437,7 +454,7 @@ class _Loader:
             else:
                 raise self._unsupported_child(node)
         if not sensors:
-            raise SceneError(f"{self.path}: the scene has no <sensor>")
+            raise self.error(None, "the scene has no <sensor>")
         if len(sensors) > 1:
             self.ctx.warn(sensors[1], "more than one sensor; the first one is used")
         if len(integrators) > 1:
@@ -455,6 +472,6 @@ class _Loader:
             material=np.concatenate(self.material) if self.material else np.zeros(0, np.int32),
             emitter=np.concatenate(self.emitter) if self.emitter else np.zeros(0, np.int32),
             bsdfs=self.bsdfs,
-            area_radiance=np.array(self.area_radiance, np.float32).reshape(-1, 3),
-            env_radiance=None if env is None else np.asarray(env, np.float32),
+            area_radiance=np.array(self.area_radiance, np.float64).reshape(-1, 3),
+            env_radiance=None if env is None else np.asarray(env, np.float64),
             camera=camera, spp=spp, integrator=integrator)

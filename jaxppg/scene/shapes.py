@@ -1,7 +1,7 @@
 """Shapes of the Mitsuba 3 subset as triangle meshes, and their world-space triangles.
 
 ``rectangle`` is [-1, 1]² at z = 0 with normal +z; ``cube`` is [-1, 1]³ with flat outward
-normals; ``obj`` and ``ply`` are read from files. As in Mitsuba 3, a mesh file's vertex normals
+normals; ``obj`` files are read here, ``ply`` files by `ply`. As in Mitsuba 3, a mesh file's vertex normals
 become shading normals; when a file has none (and ``face_normals`` is false) they are
 recomputed in world space, weighting each face normal by the angle it spans at the vertex
 (Thürmer & Wüthrich 1998, Mitsuba's ``Mesh::recompute_vertex_normals``).
@@ -11,6 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import transform
+from .xml import FLOAT32_MAX
+
+# World coordinates stay within ±1e18, so that the renderer's float32 squared distances and
+# areas (up to 12 · 1e36) do not overflow.
+WORLD_LIMIT = 1e18
+# Smaller triangles are degenerate: the renderer's float32 intersection data holds 1 / (2 area).
+MIN_DOUBLE_AREA = 1e-30
 
 
 @dataclass
@@ -70,7 +77,7 @@ def read_obj(filename) -> Mesh:
 
     Each distinct ``v/vt/vn`` index triple of the faces becomes one vertex, numbered in order
     of first use; polygons are fans; ``vn`` normals are kept when the faces reference them.
-    Raises ``ValueError`` on malformed lines or bad indices.
+    Raises ``ValueError`` on malformed lines, bad indices and what :func:`validate` refuses.
     """
     v, vn, nvt = [], [], 0
     keys, faces = {}, []
@@ -98,7 +105,7 @@ def read_obj(filename) -> Mesh:
                         for part, count in zip(parts, (len(v), nvt, len(vn))):
                             i = int(part) if part else 0
                             i = count + 1 + i if i < 0 else i
-                            if i > count or (i == 0 and part):
+                            if part and not 1 <= i <= count:
                                 raise IndexError(token)
                             key.append(i)
                         if key[0] == 0:
@@ -118,28 +125,24 @@ def read_obj(filename) -> Mesh:
     if vn:
         table = np.vstack([np.zeros((1, 3)), np.array(vn, np.float64)])
         normals = table[[k[2] for k in order]]   # a vertex without vn gets 0 (face normal)
-    return Mesh(vertex_positions, np.array(faces, np.int64).reshape(-1, 3), normals)
+    return validate(Mesh(vertex_positions, np.array(faces, np.int64).reshape(-1, 3), normals))
 
 
-def read_ply(filename) -> Mesh:
-    """A PLY file (ASCII or binary) through trimesh's reader, vertices in file order.
-
-    ``nx, ny, nz`` vertex properties become the normals; quads are split as fans.
-    """
-    from trimesh.exchange.ply import load_ply
-
-    with open(filename, "rb") as f:
-        data = load_ply(f)
-    faces = np.asarray(data.get("faces", np.zeros((0, 3))), np.int64)
-    if faces.ndim != 2 or faces.shape[1] < 3:
-        raise ValueError("faces must be triangles or quads")
-    if faces.shape[1] > 3:
-        faces = np.array([t for poly in faces for t in _fan(poly)], np.int64).reshape(-1, 3)
-    positions = np.asarray(data["vertices"], np.float64).reshape(-1, 3)
-    if faces.size and (faces.min() < 0 or faces.max() >= len(positions)):
-        raise ValueError("a face refers to a missing vertex")
-    normals = data.get("vertex_normals")
-    return Mesh(positions, faces, None if normals is None else np.asarray(normals, np.float64))
+def validate(mesh: Mesh) -> Mesh:
+    """``mesh`` once checked: it has faces, its indices name its vertices, and its positions
+    are finite in float32. Raises ``ValueError`` saying what is wrong."""
+    if not len(mesh.faces):
+        raise ValueError("the mesh has no faces")
+    faces = mesh.faces
+    if not (np.all(faces == np.round(faces)) and faces.min() >= 0
+            and faces.max() < len(mesh.positions)):
+        raise ValueError(f"a face refers to a vertex that does not exist (the mesh has "
+                         f"{len(mesh.positions)} vertices)")
+    bad = ~np.all(np.abs(mesh.positions) <= FLOAT32_MAX, axis=1)
+    if bad.any():
+        raise ValueError(f"{int(bad.sum())} vertex position(s) are NaN, Inf or beyond "
+                         "float32's range")
+    return Mesh(mesh.positions, faces.astype(np.int64), mesh.normals)
 
 
 def _unit_angle(a, b):
@@ -179,17 +182,17 @@ def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=Fa
     missing or zero shading normal falls back to the face normal. As in Mitsuba 3 (the
     ``rectangle`` included), a mirroring ``to_world`` turns the geometric normal but not the
     shading normals. ``flip_normals`` reverses the winding and negates the shading normals
-    (Mitsuba flips both ``si.n`` and ``si.sh_frame.n``). A triangle is degenerate when twice its area is
-    ≤ 1e-8 · (longest edge)², evaluated on the float32-rounded vertices.
+    (Mitsuba flips both ``si.n`` and ``si.sh_frame.n``). A triangle is degenerate when twice
+    its area is ≤ 1e-8 · (longest edge)² or ≤ `MIN_DOUBLE_AREA`, evaluated on the
+    float32-rounded vertices.
 
-    Returns ``(Triangles, dropped_count)``; raises ``ValueError`` for non-finite vertices.
+    Returns ``(Triangles, dropped_count)``; raises ``ValueError`` where ``to_world`` takes
+    a vertex to NaN, Inf or beyond `WORLD_LIMIT`.
     """
-    bad = ~np.all(np.isfinite(mesh.positions), axis=1)
-    if bad.any():
-        raise ValueError(f"the mesh has {int(bad.sum())} vertex position(s) that are NaN or Inf")
     positions = transform.transform_points(to_world, mesh.positions)
-    if not np.all(np.isfinite(positions)):
-        raise ValueError("to_world maps vertex positions to NaN or Inf")
+    if not np.all(np.abs(positions) <= WORLD_LIMIT):
+        raise ValueError(f"to_world maps vertex positions to NaN, Inf or beyond ±{WORLD_LIMIT:g} "
+                         "(the renderer's float32 squared distances would overflow)")
     positions = positions.astype(np.float32).astype(np.float64)
     faces = mesh.faces
     p = [positions[faces[:, k]] for k in range(3)]
@@ -210,7 +213,7 @@ def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=Fa
         n.append(np.where(ok[:, None], nk, ng))
 
     edge2 = np.max([np.sum((p[(k + 1) % 3] - p[k]) ** 2, axis=1) for k in range(3)], axis=0)
-    keep = np.linalg.norm(cross, axis=1) > 1e-8 * edge2
+    keep = np.linalg.norm(cross, axis=1) > np.maximum(1e-8 * edge2, MIN_DOUBLE_AREA)
     if flip_normals:
         p[1], p[2], n[1], n[2] = p[2], p[1], n[2], n[1]
         n = [-x for x in n]

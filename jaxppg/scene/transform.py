@@ -58,12 +58,19 @@ def look_at(origin, target, up=None):
     up = coordinate_system(direction) if up is None else np.asarray(up, np.float64)
     left = np.cross(up, direction)
     length = np.linalg.norm(left)
-    if length == 0:
-        raise ValueError("the up vector is parallel to the viewing direction")
+    if not length > 1e-9 * np.linalg.norm(up):
+        raise ValueError("the up vector is zero or parallel to the viewing direction")
     left = left / length
     m = np.eye(4)
     m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = left, np.cross(direction, left), direction, origin
     return m
+
+
+def orthonormality_error(m):
+    """``max |L Lᵀ − I|`` of the linear part ``L`` of ``m``: 0 for a rotation, mirrored or not;
+    Mitsuba's ``Transform::has_scale`` is this above 1e-3."""
+    linear = m[:3, :3]
+    return float(np.abs(linear @ linear.T - np.eye(3)).max())
 
 
 def transform_points(m, p):
@@ -75,11 +82,20 @@ def transform_points(m, p):
 
 def transform_normals(m, n):
     """``[N, 3]`` normals by the inverse transpose of ``m``'s linear part, normalised
-    (a zero or non-invertible result is returned as zero)."""
+    (a zero or non-invertible result is returned as zero). Directions do not depend on
+    scale, so matrix and normals are scaled to unit size first: no tiny or huge transform
+    overflows."""
+    linear = m[:3, :3] / max(np.abs(m[:3, :3]).max(), np.finfo(np.float64).tiny)
     try:
-        inv_t = np.linalg.inv(m[:3, :3]).T
+        inv_t = np.linalg.inv(linear).T
     except np.linalg.LinAlgError:
         return np.zeros_like(n)
-    out = n @ inv_t.T
+    out = _unit_rows(n) @ (inv_t / np.abs(inv_t).max()).T
     length = np.linalg.norm(out, axis=1, keepdims=True)
     return np.where(length > 0, out / np.where(length > 0, length, 1.0), 0.0)
+
+
+def _unit_rows(v):
+    """``v``'s rows divided by their largest absolute entry (zero rows stay zero)."""
+    largest = np.abs(v).max(axis=1, keepdims=True)
+    return v / np.where(largest > 0, largest, 1.0)

@@ -11,7 +11,6 @@ Parsing is in three steps, all on the host:
    into a Python value; :class:`Properties` hands those values to a plugin and reports any
    parameter the plugin did not use, like Mitsuba's "unreferenced property" error.
 """
-import math
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -26,6 +25,12 @@ PROPERTY_TAGS = {"integer", "float", "boolean", "string", "rgb", "spectrum", "po
                  "transform"}
 _NAME = r"[A-Za-z_][A-Za-z0-9_]*"
 _PARAM = re.compile(rf"\$({_NAME})")
+_FLOAT = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*", re.ASCII)
+_INTEGER = re.compile(r"\s*[+-]?\d+\s*", re.ASCII)
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+INT64_RANGE = (-2 ** 63, 2 ** 63)    # Mitsuba's integer properties are int64 ...
+INT32_RANGE = (-2 ** 31, 2 ** 31)    # ... which its plugins read as int or uint32
+MAX_DEPTH = 100     # element nesting: far beyond what scenes need, well within recursion
 
 
 @dataclass
@@ -43,18 +48,26 @@ class Node:
         return f"<{self.tag}{shown}>"
 
 
+def printable(text: str) -> str:
+    """``text`` with control characters and line breaks escaped (``\\n``), so that a message
+    quoting the user's input stays on one line."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class Context:
     """The file being loaded: builds errors and warnings that name ``file:line: <element>``."""
 
     def __init__(self, path: str):
         self.path = path
 
-    def error(self, node, message) -> SceneError:
-        return SceneError.at(self.path, node.line if node else None,
-                             node.describe() if node else None, message)
+    def error(self, node, message, line=None) -> SceneError:
+        """``file:line: <element>: message`` (``file: message`` without a node or line)."""
+        return SceneError.at(printable(self.path), node.line if node else line,
+                             printable(node.describe()) if node else None, printable(message))
 
     def warn(self, node, message):
-        warnings.warn(f"{self.path}:{node.line}: {node.describe()}: {message}", stacklevel=3)
+        warnings.warn(printable(f"{self.path}:{node.line}: {node.describe()}: {message}"),
+                      stacklevel=3)
 
 
 def parse(path: str, ctx: Context) -> Node:
@@ -63,12 +76,14 @@ def parse(path: str, ctx: Context) -> Node:
         with open(path, "rb") as f:
             data = f.read()
     except OSError as e:
-        raise SceneError(f"{path}: cannot read the scene file: {e.strerror or e}") from None
+        raise ctx.error(None, f"cannot read the scene file: {e.strerror or e}") from None
     parser = expat.ParserCreate()
     stack = [Node("#document", {}, 0)]
 
     def start(tag, attrs):
         node = Node(tag, dict(attrs), parser.CurrentLineNumber)
+        if len(stack) > MAX_DEPTH:
+            raise ctx.error(node, f"elements nested more than {MAX_DEPTH} deep")
         stack[-1].children.append(node)
         stack.append(node)
 
@@ -80,9 +95,11 @@ def parse(path: str, ctx: Context) -> Node:
     try:
         parser.Parse(data, True)
     except expat.ExpatError as e:
-        raise SceneError.at(path, e.lineno, None,
-                            f"malformed XML: {expat.ErrorString(e.code)} (column {e.offset + 1})"
-                            ) from None
+        raise ctx.error(None, f"malformed XML: {expat.ErrorString(e.code)} (column "
+                              f"{e.offset + 1})", line=e.lineno) from None
+    except (LookupError, ValueError) as e:     # the encoding the XML declaration names
+        raise ctx.error(None, f"unsupported XML encoding: {e}",
+                        line=parser.CurrentLineNumber) from None
     root = stack[0].children[0]
     if root.tag != "scene":
         raise ctx.error(root, "the root element must be <scene>")
@@ -138,20 +155,22 @@ def substitute_parameters(root: Node, overrides: dict, ctx: Context):
     visit(root, False)
     unknown = sorted(set(overrides) - known)
     if unknown:
-        raise SceneError(f"{ctx.path}: unknown scene parameter(s) {', '.join(unknown)}: the "
-                         "file declares no <default> of that name and uses no such $name")
+        raise ctx.error(None, f"unknown scene parameter(s) {', '.join(unknown)}: the file "
+                              "declares no <default> of that name and uses no such $name")
 
 
 # --- typed values -------------------------------------------------------------------------
 
 def parse_float(text: str, node: Node, ctx: Context, what="value") -> float:
-    """A finite float (Mitsuba's parser accepts the same spellings; NaN/Inf are rejected)."""
-    try:
-        value = float(text)
-    except (TypeError, ValueError):
-        raise ctx.error(node, f"could not parse floating point {what} \"{text}\"") from None
-    if not math.isfinite(value):
-        raise ctx.error(node, f"{what} must be finite, got \"{text}\"")
+    """A decimal number that float32 can hold (the renderer's precision): NaN, Inf and
+    magnitudes beyond ±3.4e38 are rejected, as are spellings Mitsuba's parser refuses."""
+    if not _FLOAT.fullmatch(text):
+        if text.strip().lower().lstrip("+-") in ("nan", "inf", "infinity"):
+            raise ctx.error(node, f"{what} must be finite, got \"{text}\"")
+        raise ctx.error(node, f"could not parse floating point {what} \"{text}\"")
+    value = float(text)
+    if not abs(value) <= FLOAT32_MAX:
+        raise ctx.error(node, f"{what} \"{text}\" is beyond float32's range (±3.4e38)")
     return value
 
 
@@ -176,7 +195,7 @@ def parse_vector3(node: Node, ctx: Context, *, default=0.0, value_attr="value") 
     if value_attr in node.attrs:
         if any(k in node.attrs for k in "xyz"):
             raise ctx.error(node, f"give either \"{value_attr}\" or x/y/z, not both")
-        v = parse_floats(node.attrs[value_attr], node, ctx)
+        v = parse_floats(node.attrs[value_attr], node, ctx, value_attr)
         if len(v) != 3:
             raise ctx.error(node, f"\"{value_attr}\" needs 3 numbers, got {len(v)}")
         return tuple(v)
@@ -247,10 +266,10 @@ def parse_transform(node, ctx):
             raise ctx.error(op, f"unknown transform operation <{op.tag}> (expected translate, "
                                 "rotate, scale, matrix or lookat)")
         m = step @ m
-    if not np.all(np.isfinite(m)):
-        raise ctx.error(node, "the transform is not finite")
+    if not np.all(np.abs(m) <= FLOAT32_MAX):
+        raise ctx.error(node, "the composed matrix is not finite in float32 (an entry is NaN, "
+                              "Inf or beyond ±3.4e38)")
     return m
-
 
 
 def property_value(node: Node, ctx: Context):
@@ -272,8 +291,11 @@ def property_value(node: Node, ctx: Context):
     if node.children:
         raise ctx.error(node, "a property element has no children")
     if tag == "integer":
-        if not re.fullmatch(r"\s*[+-]?\d+\s*", text):
+        if not _INTEGER.fullmatch(text):
             raise ctx.error(node, f"could not parse integer value \"{text}\"")
+        digits = text.strip().lstrip("+-").lstrip("0")
+        if len(digits) > 19 or not INT64_RANGE[0] <= int(text) < INT64_RANGE[1]:
+            raise ctx.error(node, f"integer value \"{text}\" is beyond the 64-bit range")
         return int(text)
     if tag == "float":
         return parse_float(text, node, ctx)
@@ -331,7 +353,8 @@ class Properties:
         return name in self.values
 
     def get(self, name, kind, default=None):
-        """The value of ``name`` checked to be of ``kind`` (int/float/bool/str/spectrum)."""
+        """The value of ``name`` checked to be of ``kind`` (int/float/bool/str/spectrum); an
+        int must fit 32 bits."""
         if name not in self.values:
             return default
         self.used.add(name)
@@ -340,6 +363,9 @@ class Properties:
         if isinstance(value, bool) and bool not in types or not isinstance(value, types):
             raise self.ctx.error(child, f"parameter '{name}' has the wrong type "
                                         f"(expected {kind}, got <{child.tag}>)")
+        if kind == "int" and not INT32_RANGE[0] <= value < INT32_RANGE[1]:
+            raise self.ctx.error(child, f"parameter '{name}' is beyond the 32-bit range "
+                                        "(Mitsuba 3 reads it as int or uint32)")
         return float(value) if kind == "float" else value
 
     def transform(self, name):
