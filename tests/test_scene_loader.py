@@ -470,7 +470,6 @@ def test_missing_version_and_unknown_tags(tmp_path):
         load_description(path)
     bad(tmp_path, "<medium type=\"homogeneous\"/>", "<medium", "<medium type=\"homogeneous\">",
         "unsupported element")
-    bad(tmp_path, '<include filename="other.xml"/>', "<include", "<include>", "not supported")
     bad(tmp_path, '<shape type="cube"><texture type="bitmap"/></shape>', "<texture",
         "textures are not supported")
     bad(tmp_path, '<shape type="cube"><bsdf type="diffuse"><texture type="checkerboard" '
@@ -532,9 +531,9 @@ def test_parameter_errors(tmp_path):
 
 def test_ids_and_refs(tmp_path):
     bad(tmp_path, '<bsdf type="diffuse" id="a"/>\n<bsdf type="conductor" id="a"/>',
-        'type="conductor"', "duplicate id 'a'", "line")
+        'type="conductor"', 'duplicate id "a"', "first defined at ")
     bad(tmp_path, '<shape type="cube">\n<ref id="nowhere"/></shape>', "nowhere",
-        "undefined id 'nowhere'")
+        'undefined id "nowhere"')
     bad(tmp_path, '<shape type="cube" id="c"/>\n<shape type="cube"><ref id="c"/></shape>',
         '<ref id="c"', "expected a <bsdf>")
 
@@ -546,7 +545,7 @@ def test_circular_bsdf_reference(tmp_path):
 
 def test_mesh_file_errors(tmp_path):
     bad(tmp_path, '<shape type="obj">\n<string name="filename" value="missing.obj"/></shape>',
-        "missing.obj", "mesh file not found", "missing.obj")
+        "missing.obj", 'mesh file "missing.obj" not found')
     (tmp_path / "garbage.obj").write_text("v 1 2 abc\n")
     bad(tmp_path, '<shape type="obj">\n<string name="filename" value="garbage.obj"/></shape>',
         "garbage.obj", "cannot read mesh file", "line 1")
@@ -555,10 +554,10 @@ def test_mesh_file_errors(tmp_path):
         "garbage.ply", "cannot read mesh file")
     (tmp_path / "nan.obj").write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     bad(tmp_path, '<shape type="obj" id="n">\n<string name="filename" value="nan.obj"/></shape>',
-        "nan.obj", "nan.obj: 1 vertex position(s) are NaN, Inf")
+        "nan.obj", 'nan.obj": 1 vertex position(s) are NaN, Inf')
     write_binary_ply(tmp_path / "inf.ply", [(0, 0, 0), (np.inf, 0, 0), (0, 1, 0)], [(0, 1, 2)])
     bad(tmp_path, '<shape type="ply" id="i">\n<string name="filename" value="inf.ply"/></shape>',
-        "inf.ply", "inf.ply: 1 vertex position(s) are NaN, Inf")
+        "inf.ply", 'inf.ply": 1 vertex position(s) are NaN, Inf')
 
 
 def test_emitter_errors(tmp_path):
@@ -606,7 +605,7 @@ def mesh_error(tmp_path, name, data, *fragments):
     (tmp_path / name).write_bytes(data if isinstance(data, bytes) else data.encode())
     body = (f'<shape type="{name.rsplit(".", 1)[1]}">\n<string name="filename" value="{name}"/>'
             '</shape>')
-    return bad(tmp_path, body, f'value="{name}"', f"cannot read mesh file {tmp_path / name}: ",
+    return bad(tmp_path, body, f'value="{name}"', f'cannot read mesh file "{tmp_path / name}": ',
                *fragments)
 
 
@@ -854,3 +853,280 @@ def test_emitting_shape_without_bsdf_reflects_nothing_as_in_mitsuba(tmp_path):
             floor_material = d.bsdfs[d.material[d.emitter < 0][0]]
             assert tuple(floor_material.reflectance) == (0.5, 0.5, 0.5)
     assert means["none"] == means["black"] and means["grey"] > means["none"]
+
+
+# --- perspective parameters a pinhole camera reads and does not use -----------------------
+
+@pytest.mark.parametrize("extra", [
+    '<float name="fov" value="33"/><float name="focus_distance" value="3"/>',
+    '<float name="fov" value="33"/><integer name="focus_distance" value="3"/>',
+    '<float name="fov" value="33"/><float name="shutter_open" value="0.1"/>'
+    '<float name="shutter_close" value="0.5"/>',
+    '<string name="focal_length" value="35mm"/>',
+    '<string name="focal_length" value="20"/><float name="focus_distance" value="2"/>',
+])
+def test_perspective_parameters_mitsuba_reads(tmp_path, mi, extra):
+    sensor = SENSOR.replace('<float name="fov" value="45"/>', extra)
+    path = write_scene(tmp_path, '<shape type="cube"/>', sensor=sensor)
+    params = mi.traverse(mi.load_file(str(path)))
+    assert load_quiet(path).camera.fov_x_degrees == pytest.approx(params["cam.x_fov"], rel=1e-5)
+
+
+@pytest.mark.parametrize("extra, marker, fragment", [
+    ('<float name="aperture_radius" value="0.1"/>', "aperture_radius",
+     "unsupported parameter 'aperture_radius'"),
+    ('<string name="focus_distance" value="3"/>', "focus_distance", "wrong type"),
+    ('<float name="shutter_open" value="0.6"/>', "<sensor", "shutter_open <= shutter_close"),
+    ('<string name="focal_length" value="35mm"/><float name="fov" value="30"/>', "focal_length",
+     "either 'fov' or 'focal_length'"),
+    ('<string name="focal_length" value="0mm"/>', "focal_length", "must be positive"),
+    ('<string name="focal_length" value="35cm"/>', "focal_length", "could not parse"),
+    ('<string name="focal_length" value="35mm"/><string name="fov_axis" value="y"/>',
+     "fov_axis", "unsupported parameter 'fov_axis'"),
+])
+def test_perspective_parameters_mitsuba_refuses(tmp_path, mi, extra, marker, fragment):
+    sensor = SENSOR.replace('<float name="fov" value="45"/>', extra)
+    path = write_scene(tmp_path, "", sensor=sensor)
+    with pytest.raises(RuntimeError):
+        mi.load_file(str(path))
+    expect_error(path, marker, fragment)
+
+
+# --- <include> and <path> ---------------------------------------------------------------
+
+TRIANGLE_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+
+
+def scene_file(path, body, version="3.0.0"):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f'<scene version="{version}">\n{body}\n</scene>\n')
+    return path
+
+
+def obj_shape(filename, extra=""):
+    return f'<shape type="obj"><string name="filename" value="{filename}"/>{extra}</shape>'
+
+
+def test_include_is_resolved_as_in_mitsuba(tmp_path, mi):
+    """An include is found beside the including file; its <scene> children take its place,
+    another root element takes it itself; mesh files are found from the main file's folder
+    (in an included file too), and defaults are scene-wide."""
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "a.obj").write_text(TRIANGLE_OBJ)
+    (tmp_path / "parts" / "deeper").mkdir(parents=True)
+    (tmp_path / "parts" / "deeper" / "d.obj").write_text(TRIANGLE_OBJ.replace("0 1 0", "0 2 0"))
+    scene_file(tmp_path / "parts" / "shapes.xml",
+               '<default name="mesh" value="meshes/a.obj"/>\n<include filename="more.xml"/>')
+    scene_file(tmp_path / "parts" / "more.xml", obj_shape("parts/deeper/d.obj",
+                                                          '<ref id="red"/>'))
+    (tmp_path / "parts" / "red.xml").write_text(
+        '<bsdf version="3.0.0" type="diffuse" id="red"><rgb name="reflectance" '
+        'value="0.8, 0.1, 0.1"/></bsdf>')
+    main = scene_file(tmp_path / "main.xml", SENSOR + '\n<include filename="parts/red.xml"/>\n'
+                      '<include filename="parts/shapes.xml"/>\n' + obj_shape("$mesh"))
+    d = load_quiet(main)
+    scene = mi.load_file(str(main), optimize=False)
+    assert len(d.p0) == len(scene.shapes()) == 2
+    area = 0.5 * np.linalg.norm(np.cross(d.p1 - d.p0, d.p2 - d.p0), axis=1)
+    np.testing.assert_allclose(sorted(area), sorted(sh.surface_area() for sh in scene.shapes()),
+                               rtol=1e-6)
+    assert d.bsdfs[d.material[0]].reflectance == (0.8, 0.1, 0.1)
+    d = load_quiet(main, mesh="parts/deeper/d.obj")       # --set of an included default
+    assert len(d.p0) == 2 and np.all(d.p2[:, 1] == 2)
+
+
+def test_mesh_files_of_an_included_file_are_found_from_the_main_file(tmp_path, mi):
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "parts" / "m.obj").write_text(TRIANGLE_OBJ)
+    scene_file(tmp_path / "parts" / "part.xml", obj_shape("m.obj"))
+    main = scene_file(tmp_path / "main.xml", SENSOR + '\n<include filename="parts/part.xml"/>')
+    with pytest.raises(RuntimeError, match="m.obj"):
+        mi.load_file(str(main))
+    with pytest.raises(SceneError, match=r'parts/part.xml:2: <string name="filename" '
+                                         r'value="m.obj">: mesh file "m.obj" not found'):
+        load_description(main)
+
+
+def test_path_adds_a_folder_as_in_mitsuba(tmp_path, mi):
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "a.obj").write_text(TRIANGLE_OBJ)
+    (tmp_path / "parts").mkdir()
+    scene_file(tmp_path / "parts" / "part.xml", obj_shape("a.obj"))
+    main = scene_file(tmp_path / "main.xml", SENSOR + '\n<path value="meshes"/>\n'
+                      + obj_shape("a.obj") + '\n<path value="parts"/>\n'
+                      '<include filename="part.xml"/>')
+    assert len(mi.load_file(str(main)).shapes()) == 2
+    assert len(load_quiet(main).p0) == 2
+    bad(tmp_path, '<path value="nowhere"/>', "nowhere", 'folder "nowhere" not found')
+    bad(tmp_path, '<shape type="cube"><path value="meshes"/></shape>', "<path",
+        "<path> must be a child of <scene>")
+
+
+def test_include_errors_name_both_files(tmp_path):
+    main = scene_file(tmp_path / "main.xml", SENSOR + '\n<include filename="a.xml"/>')
+    scene_file(tmp_path / "a.xml", '<shape type="cube"/>\n<include filename="sub/b.xml"/>')
+    scene_file(tmp_path / "sub" / "b.xml", '<include filename="../main.xml"/>')
+    with pytest.raises(SceneError) as info:
+        load_description(main)
+    message = str(info.value)
+    assert "b.xml:2: <include" in message and "forms a cycle" in message
+    assert "main.xml → " in message and message.endswith("main.xml")
+    assert len(message.splitlines()) == 1
+    scene_file(tmp_path / "a.xml", '<include filename="nothere.xml"/>')
+    with pytest.raises(SceneError, match=r'a.xml:2: <include filename="nothere.xml">: included '
+                                         r'file "nothere.xml" not found \(looked in'):
+        load_description(main)
+    scene_file(tmp_path / "a.xml", "<shape type='cube'>")
+    with pytest.raises(SceneError, match=r"a.xml:3: malformed XML"):
+        load_description(main)
+    bad(tmp_path, '<include filename="x.xml" id="y"/>', "<include", 'unexpected attribute "id"')
+
+
+def test_include_of_itself_is_a_cycle(tmp_path):
+    path = scene_file(tmp_path / "self.xml", SENSOR + '\n<include filename="self.xml"/>')
+    expect_error(path, "<include", 'including "', "forms a cycle")
+
+
+def test_defaults_in_included_files(tmp_path):
+    """As in Mitsuba 3, a <default> serves what follows it in document order in any file;
+    an override of a name no file declares is named as such."""
+    scene_file(tmp_path / "params.xml", '<default name="res" value="12"/>')
+    sensor = SENSOR.replace('value="32"', 'value="$res"')
+    main = scene_file(tmp_path / "main.xml", '<include filename="params.xml"/>\n' + sensor)
+    assert load_quiet(main).camera.width == 12
+    assert load_quiet(main, res=20).camera.width == 20
+    early = scene_file(tmp_path / "early.xml", sensor + '\n<include filename="params.xml"/>')
+    expect_error(early, "$res", "undefined parameter $res")
+    assert load_quiet(early, res=9).camera.width == 9
+    with pytest.raises(SceneError, match=r'unknown scene parameter\(s\) "spp": neither the file '
+                                         r"nor a file it includes"):
+        load_description(main, spp=4)
+
+
+# --- files older than version 2.0.0 -----------------------------------------------------
+
+OLD_SCENE = """<integrator type="path"><integer name="{maxDepth}" value="3"/>
+    <boolean name="{hideEmitters}" value="true"/></integrator>
+<sensor type="perspective" id="cam"><float name="fov" value="30"/>
+    <string name="{fovAxis}" value="y"/><float name="{nearClip}" value="0.1"/>
+    <transform name="{toWorld}"><lookat origin="0, 1, 4" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <sampler type="independent"><integer name="{sampleCount}" value="9"/></sampler>
+    <film type="hdrfilm"><integer name="width" value="20"/><integer name="height" value="10"/>
+        <rfilter type="box"/></film></sensor>
+<shape type="cube"><boolean name="{faceNormals}" value="true"/>
+    <bsdf type="diffuse"><rgb name="{diffuseReflectance}" value="0.2, 0.3, 0.4"/></bsdf></shape>
+<shape type="rectangle"><bsdf type="dielectric"><float name="{intIOR}" value="1.3"/>
+    <string name="{extIOR}" value="air"/></bsdf></shape>"""
+OLD_NAMES = ["maxDepth", "hideEmitters", "fovAxis", "nearClip", "toWorld", "sampleCount",
+             "faceNormals", "diffuseReflectance", "intIOR", "extIOR"]
+NEW_NAMES = ["max_depth", "hide_emitters", "fov_axis", "near_clip", "to_world", "sample_count",
+             "face_normals", "reflectance", "int_ior", "ext_ior"]
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("maxDepth", "max_depth"), ("intIOR", "int_ior"), ("toWorld", "to_world"),
+    ("already_snake", "already_snake"), ("HDRFilm", "HDRFilm"), ("fooBARBaz", "foo_barbaz"),
+    ("uoffset", "uoffset"), ("a1B", "a1B"), ("éB", "éB")])
+def test_snake_case_is_mitsubas(name, expected):
+    from jaxppg.scene.upgrade import snake_case
+    assert snake_case(name) == expected
+
+
+def test_files_before_version_2_are_upgraded_as_in_mitsuba(tmp_path, mi):
+    old = scene_file(tmp_path / "old.xml", OLD_SCENE.format(**dict(zip(OLD_NAMES, OLD_NAMES))),
+                     version="0.6.0")
+    new = scene_file(tmp_path / "new.xml", OLD_SCENE.format(**dict(zip(OLD_NAMES, NEW_NAMES))))
+    d_old, d_new = load_quiet(old), load_quiet(new)
+    for field in ("p0", "p1", "p2", "n0", "material"):
+        np.testing.assert_array_equal(getattr(d_old, field), getattr(d_new, field))
+    assert d_old.bsdfs == d_new.bsdfs and d_old.integrator == d_new.integrator
+    assert (d_old.camera.fov_x_degrees, d_old.spp) == (d_new.camera.fov_x_degrees, d_new.spp) \
+        and d_old.integrator.params["max_depth"] == 3
+    params = mi.traverse(mi.load_file(str(old)))
+    assert d_old.camera.fov_x_degrees == pytest.approx(params["cam.x_fov"], rel=1e-5)
+    np.testing.assert_allclose(d_old.camera.to_world, np.array(params["cam.to_world"].matrix),
+                               atol=1e-6)
+
+
+def test_version_2_files_are_read_as_they_are_as_in_mitsuba(tmp_path, mi):
+    path = scene_file(tmp_path / "two.xml", OLD_SCENE.format(**dict(zip(OLD_NAMES, OLD_NAMES))),
+                      version="2.0.0")
+    with pytest.raises(RuntimeError, match="maxDepth"):
+        mi.load_file(str(path))
+    expect_error(path, "faceNormals", "unsupported parameter 'faceNormals'")
+    renamed = scene_file(tmp_path / "two.xml",
+                         OLD_SCENE.format(**dict(zip(OLD_NAMES, NEW_NAMES))), version="2.1.0")
+    assert load_quiet(renamed).spp == 9
+
+
+def test_an_included_old_file_is_upgraded_alone(tmp_path):
+    scene_file(tmp_path / "old.xml", '<bsdf type="dielectric" id="glass"><float name="intIOR" '
+                                     'value="1.3"/></bsdf>', version="0.5.0")
+    main = scene_file(tmp_path / "main.xml", SENSOR + '\n<include filename="old.xml"/>\n'
+                      '<shape type="cube"><ref id="glass"/></shape>')
+    assert load_quiet(main).bsdfs[0].eta == pytest.approx(1.3 / 1.000277, rel=1e-6)
+    scene_file(tmp_path / "old.xml", '<shape type="cube"><boolean name="faceNormals" '
+                                     'value="true"/></shape>', version="3.0.0")
+    with pytest.raises(SceneError, match=r"old.xml:2: .*unsupported parameter 'faceNormals'"):
+        load_description(main)
+
+
+@pytest.mark.parametrize("version", ["4.0.0", "abc", "3.0.0.1", ""])
+def test_unsupported_versions_are_errors(tmp_path, version):
+    path = scene_file(tmp_path / "v.xml", SENSOR, version=version)
+    expect_error(path, "<scene", f'unsupported scene version "{version}"')
+
+
+# --- messages quote long values shortened -----------------------------------------------
+
+LONG = ", ".join(f"{400 + 10 * i}:0.{i % 10}" for i in range(150))    # about 1,500 characters
+
+
+@pytest.mark.parametrize("body, marker", [
+    (f'<shape type="cube"><bsdf type="diffuse"><spectrum name="reflectance" value="{LONG}"/>'
+     "</bsdf></shape>", "<spectrum"),
+    (f'<shape type="cube"><bsdf type="diffuse"><float name="reflectance" value="{LONG}"/>'
+     "</bsdf></shape>", "reflectance"),
+    (f'<shape type="cube"><bsdf type="{"x" * 1500}"/></shape>', "<bsdf"),
+    (f'<shape type="cube"><bsdf type="dielectric"><string name="int_ior" value="{"g" * 900}"/>'
+     "</bsdf></shape>", "int_ior"),
+    (f'<shape type="obj"><string name="filename" value="{"m" * 900}.obj"/></shape>', "filename"),
+    (f'<shape type="cube"><float name="{"n" * 900}" value="1"/></shape>', "nnn"),
+    (f'<shape type="cube" id="{"i" * 900}"/><shape type="cube" id="{"i" * 900}"/>', "<shape"),
+    (f'<include filename="{"f" * 900}.xml"/>', "<include"),
+])
+def test_long_values_are_shortened_in_messages(tmp_path, body, marker):
+    message = bad(tmp_path, body, marker)
+    assert "…" in message and len(message) < 400 + len(str(tmp_path)) * 4, message
+
+
+def test_long_values_are_shortened_in_mesh_errors(tmp_path):
+    (tmp_path / "long.obj").write_text("v 0 0 0\nv 1 0 0\nv " + "9" * 2000 + "x 0 0\n")
+    message = bad(tmp_path, obj_shape("long.obj"), "long.obj", "could not parse")
+    assert "…" in message and len(message) < 400 + len(str(tmp_path)) * 2, message
+
+
+# --- repeated warnings ------------------------------------------------------------------
+
+def test_repeated_warnings_are_summarised_once_per_kind(tmp_path):
+    (tmp_path / "d.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 2 0 0\nf 1 2 3\nf 1 2 4\n")
+    shapes = "\n".join(obj_shape("d.obj").replace('type="obj"', f'type="obj" id="m{i}"')
+                       for i in range(5))
+    scene_file(tmp_path / "more.xml", shapes.replace('id="m', 'id="more'))
+    rotate = '<shape type="rectangle"><transform name="to_world"><rotate x="2" angle="5"/>' \
+             '</transform></shape>'
+    path = write_scene(tmp_path, f'{shapes}\n<include filename="more.xml"/>\n{rotate}\n{rotate}')
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        d = load_description(path)
+    assert len(d.p0) == 10 + 4
+    messages = [str(w.message) for w in caught]
+    assert len(messages) == 2, messages
+    degenerate = next(m for m in messages if "degenerate" in m)
+    assert degenerate.startswith("dropped degenerate triangles, 10 times: ")
+    assert f'scene.xml:{line_of(path, "m0")}: <shape type="obj" id="m0">: dropped 1 ' \
+           "degenerate triangle(s) of 2; " in degenerate
+    assert degenerate.count("dropped 1 degenerate") == 3 and degenerate.endswith("and 7 more")
+    rotation = next(m for m in messages if "rotation" in m)
+    assert rotation.startswith("rotation axes that are not unit length, 2 times: ")
+    assert all(len(m.splitlines()) == 1 for m in messages)

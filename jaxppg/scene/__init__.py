@@ -1,4 +1,5 @@
-"""Mitsuba 3 XML scenes (version 3) → host-side :class:`SceneDescription` (numpy arrays)."""
+"""Mitsuba 3 XML scenes (with their includes) → host-side :class:`SceneDescription` (numpy
+arrays)."""
 from .description import (CameraDescription, IntegratorDescription, SceneDescription,
                           load_description)
 

@@ -2,24 +2,26 @@
 
 The supported subset, with Mitsuba 3's names, defaults and meaning:
 
-- shapes ``rectangle``, ``cube``, ``obj``, ``ply`` (``filename`` relative to the XML file's
-  folder, ``face_normals``, ``flip_normals``, ``to_world``), a ``<bsdf>`` or ``<ref id>`` each
-  (default: ``diffuse`` with reflectance 0.5, or a black one on an emitting shape, as in
-  Mitsuba 3), optionally ``<emitter type="area">``;
+- shapes ``rectangle``, ``cube``, ``obj``, ``ply`` (``filename`` found by the scene's file
+  resolver, see `document`; ``face_normals``, ``flip_normals``, ``to_world``), a ``<bsdf>``
+  or ``<ref id>`` each (default: ``diffuse`` with reflectance 0.5, or a black one on an
+  emitting shape, as in Mitsuba 3), optionally ``<emitter type="area">``;
 - BSDFs built by ``jaxppg.render.bsdf.make_material``;
 - ``<emitter type="constant">`` (``radiance``, default 1);
-- sensor ``perspective`` (``fov``, ``fov_axis``, ``near_clip``, ``far_clip``, ``to_world``)
-  with film ``hdrfilm`` (``width`` 768, ``height`` 576, box ``rfilter``) and sampler
-  ``independent`` (``sample_count`` 4);
+- sensor ``perspective`` (``fov`` with ``fov_axis``, or ``focal_length``; ``near_clip``,
+  ``far_clip``, ``to_world``; ``focus_distance``, ``shutter_open`` and ``shutter_close``,
+  which Mitsuba's pinhole camera reads and does not use) with film ``hdrfilm`` (``width``
+  768, ``height`` 576, box ``rfilter``) and sampler ``independent`` (``sample_count`` 4);
 - integrators ``path`` (``max_depth`` −1, ``rr_depth`` 5, ``hide_emitters`` false) and
   ``guided_path`` (parameters kept as given).
 
 Anything else raises :class:`jaxppg.errors.SceneError` naming ``file:line: <element>``;
-harmless substitutions (a non-box pixel filter, another sampler) are warnings. What the
-renderer cannot hold is refused the same way: a number beyond float32 (an integer parameter
-beyond 32 bits), a corrupt mesh file or one without faces, a vertex or the camera beyond
-``shapes.WORLD_LIMIT``, a film beyond 2^31 − 1 pixels, and, as in Mitsuba 3, a sensor
-``to_world`` that scales (it may only rotate, mirror and translate).
+harmless substitutions (a non-box pixel filter, another sampler) are warnings, one line per
+kind for the whole load. What the renderer cannot hold is refused the same way: a number
+beyond float32 (an integer parameter beyond 32 bits), a corrupt mesh file or one without
+faces, a vertex or the camera beyond ``shapes.WORLD_LIMIT``, a film beyond 2^31 − 1 pixels,
+and, as in Mitsuba 3, a sensor ``to_world`` that scales (it may only rotate, mirror and
+translate).
 """
 import math
 import os
@@ -29,7 +31,8 @@ import numpy as np
 
 from ..render.bsdf import make_material
 from . import ply, shapes, transform
-from .xml import PROPERTY_TAGS, Context, Properties, parse, substitute_parameters
+from .document import read_document
+from .xml import PROPERTY_TAGS, Context, Properties, parse_float
 
 
 @dataclass
@@ -75,12 +78,16 @@ class SceneDescription:
 
 
 def load_description(path, **defaults) -> SceneDescription:
-    """Load the Mitsuba 3 (version 3) scene file ``path``.
+    """Load the Mitsuba 3 scene file ``path`` (with the files it includes).
 
-    ``defaults`` override the file's ``<default name=... value=...>`` parameters, e.g.
-    ``load_description("cbox.xml", spp=64)``; a name the file does not declare is an error.
+    ``defaults`` override the scene's ``<default name=... value=...>`` parameters, e.g.
+    ``load_description("cbox.xml", spp=64)``; a name the scene does not declare is an error.
     """
-    return _Loader(str(path), defaults).load()
+    ctx = Context(str(path))
+    try:
+        return _Loader(ctx, defaults).load()
+    finally:
+        ctx.flush_warnings()
 
 
 def horizontal_fov(fov, axis, aspect):
@@ -101,17 +108,16 @@ def horizontal_fov(fov, axis, aspect):
 # Pixels are numbered with int32 on the device.
 MAX_PIXELS = 2 ** 31 - 1
 
-# Mitsuba's perspective sensor without fov: a 50 mm lens on a 36×24 mm film, diagonal fov.
-_DEFAULT_FOV = math.degrees(2 * math.atan(math.hypot(36, 24) / (2 * 50)))
+
+def focal_length_fov(millimetres):
+    """Mitsuba 3's diagonal field of view (degrees) of a lens on a 36×24 mm film."""
+    return math.degrees(2 * math.atan(math.hypot(36, 24) / (2 * millimetres)))
 
 
 class _Loader:
-    def __init__(self, path, defaults):
-        self.path = path
-        self.ctx = Context(path)
-        self.folder = os.path.dirname(os.path.abspath(path))
-        self.root = parse(path, self.ctx)
-        substitute_parameters(self.root, defaults, self.ctx)
+    def __init__(self, ctx, defaults):
+        self.path, self.ctx = ctx.path, ctx
+        self.root, self.resolver = read_document(self.path, defaults, self.ctx)
         self.ids = {}
         self._collect_ids(self.root)
         self.materials = {}      # id(node) -> Material
@@ -127,8 +133,8 @@ class _Loader:
             if "id" in child.attrs and child.tag not in PROPERTY_TAGS and child.tag != "ref":
                 name = child.attrs["id"]
                 if name in self.ids:
-                    raise self.error(child, f"duplicate id '{name}' (first defined at line "
-                                            f"{self.ids[name].line})")
+                    raise self.error(child, f"duplicate id \"{name}\" (first defined at "
+                                            f"{self.ids[name].where()})")
                 self.ids[name] = child
             self._collect_ids(child)
 
@@ -145,10 +151,10 @@ class _Loader:
             raise self.error(ref, "missing attribute \"id\"")
         target = self.ids.get(ref.attrs["id"])
         if target is None:
-            raise self.error(ref, f"reference to an undefined id '{ref.attrs['id']}'")
+            raise self.error(ref, f"reference to an undefined id \"{ref.attrs['id']}\"")
         if target.tag != expected:
-            raise self.error(ref, f"id '{ref.attrs['id']}' is a {target.describe()} (line "
-                                  f"{target.line}), expected a <{expected}>")
+            raise self.error(ref, f"id \"{ref.attrs['id']}\" is a {target.describe()} (at "
+                                  f"{target.where()}), expected a <{expected}>")
         return target
 
     def _unsupported_child(self, child):
@@ -242,14 +248,15 @@ class _Loader:
             filename = props.get("filename", "str")
             if filename is None:
                 raise self.error(node, "missing parameter 'filename'")
-            file = os.path.join(self.folder, filename)
+            file = self.resolver.resolve(filename)
             where = props.line_of("filename")
             if not os.path.isfile(file):
-                raise self.error(where, f"mesh file not found: {file}")
+                raise self.error(where, f"mesh file \"{filename}\" not found (looked in "
+                                        f"{self.resolver.describe()})")
             try:
                 mesh = (shapes.read_obj if kind == "obj" else ply.read_ply)(file)
             except (OSError, ValueError) as e:
-                raise self.error(where, f"cannot read mesh file {file}: {e}") from None
+                raise self.error(where, f"cannot read mesh file \"{file}\": {e}") from None
         else:
             raise self.error(node, f"unsupported shape type '{kind}' "
                                    "(supported: rectangle, cube, obj, ply)")
@@ -261,7 +268,7 @@ class _Loader:
             raise self.error(node, str(e)) from None
         if dropped:
             self.ctx.warn(node, f"dropped {dropped} degenerate triangle(s) of "
-                                f"{len(tris) + dropped}")
+                                f"{len(tris) + dropped}", kind="dropped degenerate triangles")
         if not len(tris) and not emitters:
             self.ctx.warn(node, "the shape has no triangles")
 
@@ -384,23 +391,43 @@ class _Loader:
         if not np.all(np.abs(to_world[:3, 3]) <= shapes.WORLD_LIMIT):
             raise self.error(props.line_of("to_world"), "the sensor's to_world places it beyond "
                              f"±{shapes.WORLD_LIMIT:g}")
-        fov = props.get("fov", "float")
-        axis = props.get("fov_axis", "str", "x").lower()
-        if axis not in ("x", "y", "diagonal", "smaller", "larger"):
-            raise self.error(props.line_of("fov_axis"), f"unknown fov_axis '{axis}' (x, y, "
-                                                       "diagonal, smaller or larger)")
-        if fov is None:
-            fov, axis = _DEFAULT_FOV, "diagonal"
-        elif not 0 < fov < 180:
-            raise self.error(props.line_of("fov"), f"'fov' must be in (0, 180), got {fov}")
+        fov, axis = self._field_of_view(props)
         near = props.get("near_clip", "float", 0.01)
         far = props.get("far_clip", "float", 1e4)
         if not 0 < near < far:
             raise self.error(node, f"need 0 < near_clip < far_clip, got {near}, {far}")
+        props.get("focus_distance", "float")     # a pinhole camera has no focal plane
+        shutter = [props.get(name, "float", 0.0) for name in ("shutter_open", "shutter_close")]
+        if shutter[0] > shutter[1]:
+            raise self.error(node, "need shutter_open <= shutter_close, got "
+                                   f"{shutter[0]}, {shutter[1]}")
         props.check_unused()
         camera = CameraDescription(to_world, horizontal_fov(fov, axis, width / height),
                                    width, height)
         return camera, spp
+
+    def _field_of_view(self, props):
+        """``(fov, fov_axis)`` from ``fov`` and ``fov_axis``, or from ``focal_length`` (default
+        "50mm") along the diagonal, as Mitsuba 3's ``parse_fov`` reads them."""
+        if "fov" in props and "focal_length" in props:
+            raise self.error(props.line_of("focal_length"), "give either 'fov' or "
+                                                            "'focal_length', not both")
+        fov = props.get("fov", "float")
+        if fov is not None:
+            axis = props.get("fov_axis", "str", "x").lower()
+            if axis not in ("x", "y", "diagonal", "smaller", "larger"):
+                raise self.error(props.line_of("fov_axis"), f"unknown fov_axis \"{axis}\" (x, "
+                                                           "y, diagonal, smaller or larger)")
+            if not 0 < fov < 180:
+                raise self.error(props.line_of("fov"), f"'fov' must be in (0, 180), got {fov}")
+            return fov, axis
+        text = props.get("focal_length", "str", "50mm")
+        where = props.line_of("focal_length")
+        length = parse_float(text[:-2] if text.endswith("mm") else text, where, self.ctx,
+                             "focal_length")
+        if not length > 0:
+            raise self.error(where, f"'focal_length' must be positive, got \"{text}\"")
+        return focal_length_fov(length), "diagonal"
 
     def _integrator(self, node):
         if node is None:
@@ -446,9 +473,6 @@ class _Loader:
                 sensors.append(node)
             elif tag == "integrator":
                 integrators.append(node)
-            elif tag == "include":
-                raise self.error(node, "<include> is not supported; put the content in the "
-                                       "scene file")
             elif tag in PROPERTY_TAGS or tag == "ref":
                 raise self.error(node, f"<{tag}> is not allowed directly inside <scene>")
             else:

@@ -1,10 +1,10 @@
 """Shapes of the Mitsuba 3 subset as triangle meshes, and their world-space triangles.
 
 ``rectangle`` is [-1, 1]² at z = 0 with normal +z; ``cube`` is [-1, 1]³ with flat outward
-normals; ``obj`` files are read here, ``ply`` files by `ply`. As in Mitsuba 3, a mesh file's vertex normals
-become shading normals; when a file has none (and ``face_normals`` is false) they are
-recomputed in world space, weighting each face normal by the angle it spans at the vertex
-(Thürmer & Wüthrich 1998, Mitsuba's ``Mesh::recompute_vertex_normals``).
+normals; ``obj`` files are read here, ``ply`` files by `ply`. As in Mitsuba 3, a mesh file's
+vertex normals become shading normals; when a file has none (and ``face_normals`` is false)
+they are recomputed in world space, weighting each face normal by the angle it spans at the
+vertex (Thürmer & Wüthrich 1998, Mitsuba's ``Mesh::recompute_vertex_normals``).
 """
 from dataclasses import dataclass
 
@@ -115,7 +115,8 @@ def read_obj(filename) -> Mesh:
                         raise ValueError
                     faces += _fan(polygon)
             except IndexError as e:
-                raise ValueError(f"line {number}: face refers to a missing vertex ({e})") from None
+                raise ValueError(f"line {number}: face refers to a missing vertex "
+                                 f"(\"{e.args[0]}\")") from None
             except ValueError:
                 raise ValueError(f"line {number}: could not parse \"{line.strip()}\"") from None
     positions = np.array(v, np.float64).reshape(-1, 3)

@@ -1,15 +1,14 @@
-"""Mitsuba 3 XML: a line-numbered element tree, ``$name`` parameters and typed property values.
+"""Mitsuba 3 XML: line-numbered element trees, messages that quote them, typed property values.
 
-Parsing is in three steps, all on the host:
-
-1. :func:`parse` builds a tree of :class:`Node` (tag, attributes, children, source line) with
-   expat, so every later error can name ``file:line``.
-2. :func:`substitute_parameters` walks the tree in document order; a top-level
-   ``<default name value>`` defines ``$name`` unless the caller already set it, and every
-   ``$name`` in an attribute value is replaced (an unknown one is an error, as in Mitsuba 3).
-3. :func:`property_value` turns a property element (``<float>``, ``<rgb>``, ``<transform>``, ...)
-   into a Python value; :class:`Properties` hands those values to a plugin and reports any
-   parameter the plugin did not use, like Mitsuba's "unreferenced property" error.
+- :func:`parse` builds the tree of one file as :class:`Node` (tag, attributes, children,
+  file and line) with expat, so every later error can name ``file:line``;
+  :func:`file_version` reads its root's ``version``. Includes, ``<path>``, ``$name``
+  parameters and upgrades of old files are `document`'s.
+- :class:`Context` builds errors and warnings that name ``file:line: <element>``, on one line
+  and with long quoted values shortened.
+- :func:`property_value` turns a property element (``<float>``, ``<rgb>``, ``<transform>``, ...)
+  into a Python value; :class:`Properties` hands those values to a plugin and reports any
+  parameter the plugin did not use, like Mitsuba's "unreferenced property" error.
 """
 import re
 import warnings
@@ -23,29 +22,34 @@ from . import transform
 
 PROPERTY_TAGS = {"integer", "float", "boolean", "string", "rgb", "spectrum", "point", "vector",
                  "transform"}
-_NAME = r"[A-Za-z_][A-Za-z0-9_]*"
-_PARAM = re.compile(rf"\$({_NAME})")
 _FLOAT = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*", re.ASCII)
 _INTEGER = re.compile(r"\s*[+-]?\d+\s*", re.ASCII)
+_VERSION = re.compile(r"\s*(\d+)(?:\.(\d+))?(?:\.(\d+))?\s*", re.ASCII)
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 INT64_RANGE = (-2 ** 63, 2 ** 63)    # Mitsuba's integer properties are int64 ...
 INT32_RANGE = (-2 ** 31, 2 ** 31)    # ... which its plugins read as int or uint32
 MAX_DEPTH = 100     # element nesting: far beyond what scenes need, well within recursion
+MAX_QUOTED = 80     # a quoted value longer than this is shortened in messages
+SHOWN_WARNINGS = 3  # occurrences a repeated warning lists
 
 
 @dataclass
 class Node:
-    """One XML element with the line it starts on."""
+    """One XML element with the file and line it starts on."""
     tag: str
     attrs: dict
     line: int
     children: list = field(default_factory=list)
+    file: str = ""
 
     def describe(self) -> str:
         """The element as a user wrote it, for messages: ``<shape type="obj" id="a">``."""
-        shown = "".join(f' {k}="{self.attrs[k]}"' for k in ("type", "name", "id", "value")
-                        if k in self.attrs)
+        shown = "".join(f' {k}="{self.attrs[k]}"' for k in
+                        ("type", "name", "id", "value", "filename") if k in self.attrs)
         return f"<{self.tag}{shown}>"
+
+    def where(self) -> str:
+        return f"{self.file}:{self.line}"
 
 
 def printable(text: str) -> str:
@@ -54,36 +58,72 @@ def printable(text: str) -> str:
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
+# A value in quotes: the quote is not part of a word (an apostrophe as in "Mitsuba's" is not).
+_QUOTED = re.compile(r"""(?<!\w)(["'])((?:(?!\1).){%d,})\1(?!\w)""" % (MAX_QUOTED + 1))
+
+
+def one_line(text: str) -> str:
+    """``text`` made :func:`printable`, each quoted value longer than `MAX_QUOTED` characters
+    cut to its start and an ellipsis."""
+    return _QUOTED.sub(lambda m: f"{m[1]}{m[2][:MAX_QUOTED - 1]}…{m[1]}", printable(text))
+
+
+def located(file, line, element, message) -> str:
+    """``file:line: <element>: message`` on one line (without line or element when None)."""
+    return str(SceneError.at(one_line(file), line, element and one_line(element),
+                             one_line(message)))
+
+
 class Context:
-    """The file being loaded: builds errors and warnings that name ``file:line: <element>``."""
+    """One scene load: builds errors that name ``file:line: <element>`` and collects warnings,
+    which :meth:`flush_warnings` emits once per kind."""
 
     def __init__(self, path: str):
         self.path = path
+        self.warnings = {}    # kind -> messages
 
-    def error(self, node, message, line=None) -> SceneError:
-        """``file:line: <element>: message`` (``file: message`` without a node or line)."""
-        return SceneError.at(printable(self.path), node.line if node else line,
-                             printable(node.describe()) if node else None, printable(message))
+    def error(self, node, message) -> SceneError:
+        """``file:line: <element>: message`` (the scene file alone without a node)."""
+        if node is None:
+            return SceneError(located(self.path, None, None, message))
+        return SceneError(located(node.file, node.line, node.describe(), message))
 
-    def warn(self, node, message):
-        warnings.warn(printable(f"{self.path}:{node.line}: {node.describe()}: {message}"),
-                      stacklevel=3)
+    def warn(self, node, message, kind=None):
+        """Record a warning; those of one ``kind`` (default: the message) are summarised."""
+        self.warnings.setdefault(kind or message, []).append(
+            located(node.file, node.line, node.describe(), message))
+
+    def flush_warnings(self):
+        """One warning per kind: the message itself, or for a repeated kind its count and the
+        first `SHOWN_WARNINGS` occurrences."""
+        for kind, messages in self.warnings.items():
+            if len(messages) > 1:
+                rest = len(messages) - SHOWN_WARNINGS
+                shown = "; ".join(messages[:SHOWN_WARNINGS]) + (f"; and {rest} more" if rest > 0
+                                                                else "")
+                messages = [f"{kind}, {len(messages)} times: {shown}"]
+            warnings.warn(messages[0], stacklevel=3)
+        self.warnings = {}
 
 
-def parse(path: str, ctx: Context) -> Node:
-    """The element tree of the XML file ``path``; malformed XML names the parser's line."""
+def parse(path: str, depth=0) -> Node:
+    """The element tree of the XML file ``path``, whose root lies ``depth`` elements deep in
+    the scene; malformed XML names the parser's line."""
+    def error(message, line=None, node=None):
+        return SceneError(located(path, node.line if node else line,
+                                  node and node.describe(), message))
     try:
         with open(path, "rb") as f:
             data = f.read()
     except OSError as e:
-        raise ctx.error(None, f"cannot read the scene file: {e.strerror or e}") from None
+        raise error(f"cannot read the scene file: {e.strerror or e}") from None
     parser = expat.ParserCreate()
-    stack = [Node("#document", {}, 0)]
+    stack = [Node("#document", {}, 0, file=path)]
 
     def start(tag, attrs):
-        node = Node(tag, dict(attrs), parser.CurrentLineNumber)
-        if len(stack) > MAX_DEPTH:
-            raise ctx.error(node, f"elements nested more than {MAX_DEPTH} deep")
+        node = Node(tag, dict(attrs), parser.CurrentLineNumber, file=path)
+        if len(stack) + depth > MAX_DEPTH:
+            raise error(f"elements nested more than {MAX_DEPTH} deep", node=node)
         stack[-1].children.append(node)
         stack.append(node)
 
@@ -95,68 +135,24 @@ def parse(path: str, ctx: Context) -> Node:
     try:
         parser.Parse(data, True)
     except expat.ExpatError as e:
-        raise ctx.error(None, f"malformed XML: {expat.ErrorString(e.code)} (column "
-                              f"{e.offset + 1})", line=e.lineno) from None
+        raise error(f"malformed XML: {expat.ErrorString(e.code)} (column {e.offset + 1})",
+                    line=e.lineno) from None
     except (LookupError, ValueError) as e:     # the encoding the XML declaration names
-        raise ctx.error(None, f"unsupported XML encoding: {e}",
-                        line=parser.CurrentLineNumber) from None
-    root = stack[0].children[0]
-    if root.tag != "scene":
-        raise ctx.error(root, "the root element must be <scene>")
+        raise error(f"unsupported XML encoding: {e}", line=parser.CurrentLineNumber) from None
+    return stack[0].children[0]
+
+
+def file_version(root: Node, ctx) -> tuple:
+    """``(major, minor, patch)`` of the root's ``version``: "3.0.0", "3" or "3.1" (missing
+    parts are 0), major 0 to 3."""
     version = root.attrs.get("version")
     if version is None:
         raise ctx.error(root, "missing version attribute (expected version=\"3.x.y\")")
-    if not re.fullmatch(r"3(\.\d+){0,2}", version.strip()):
-        raise ctx.error(root, f"unsupported scene version '{version}' (only version 3 files)")
-    return root
-
-
-def _format_parameter(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return str(value)
-
-
-def substitute_parameters(root: Node, overrides: dict, ctx: Context):
-    """Apply ``<default>`` and ``$name`` substitution in place, in document order.
-
-    ``overrides`` (the caller's keyword arguments) win over ``<default>`` values. A ``$name``
-    used before any definition, or an override that no ``<default>`` declares and no
-    attribute uses, is an error.
-    """
-    params = {k: _format_parameter(v) for k, v in overrides.items()}
-    known = set()
-
-    def replace(node, text):
-        def one(match):
-            name = match.group(1)
-            if name not in params:
-                raise ctx.error(node, f"undefined parameter ${name} (declare it with "
-                                      f"<default name=\"{name}\" value=\"...\"/>)")
-            known.add(name)
-            return params[name]
-        return _PARAM.sub(one, text)
-
-    def visit(node, top_level):
-        node.attrs = {k: replace(node, v) for k, v in node.attrs.items()}
-        if node.tag == "default":
-            if not top_level:
-                raise ctx.error(node, "<default> must be a child of <scene>")
-            if set(node.attrs) != {"name", "value"}:
-                raise ctx.error(node, "<default> takes exactly the attributes name and value")
-            name = node.attrs["name"]
-            if not re.fullmatch(_NAME, name):
-                raise ctx.error(node, f"invalid parameter name '{name}'")
-            params.setdefault(name, node.attrs["value"])
-            known.add(name)
-        for child in node.children:
-            visit(child, node is root)
-
-    visit(root, False)
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ctx.error(None, f"unknown scene parameter(s) {', '.join(unknown)}: the file "
-                              "declares no <default> of that name and uses no such $name")
+    match = _VERSION.fullmatch(version)
+    if not match or int(match[1]) > 3:
+        raise ctx.error(root, f"unsupported scene version \"{version}\" (expected a Mitsuba "
+                              "version from 0.x.y to 3.x.y)")
+    return tuple(int(part or 0) for part in match.groups())
 
 
 # --- typed values -------------------------------------------------------------------------
@@ -237,7 +233,8 @@ def parse_transform(node, ctx):
             if abs(np.linalg.norm(axis) - 1) > 1e-4:
                 ctx.warn(op, f"rotation axis {axis} is not unit length; like Mitsuba 3 it is "
                              "used as given, which also scales (and Mitsuba 3 then turns "
-                             "normals as if it did not, jaxppg by the true inverse transpose)")
+                             "normals as if it did not, jaxppg by the true inverse transpose)",
+                         kind="rotation axes that are not unit length")
             step = transform.rotate(axis, parse_float(op.attrs["angle"], op, ctx, "angle"))
         elif op.tag == "matrix":
             check(op, {"value"})
