@@ -142,6 +142,20 @@ def _direction_pairs():
     return wi, wo
 
 
+def reflection_mismatch(wi, wo):
+    """``[N]``: how far the pairs ``[3, N]`` leave a reflection's pdf undetermined.
+
+    A reflection pair's pdf is defined by the inputs only to within the mismatch of
+    wi·h and wo·h (h = normalize(wi + wo)), equal for exact unit vectors: float32 inputs
+    near grazing mirror configurations make it ~1e-2, and implementations use wi·h / wo·h
+    differently, so a pdf tolerance widens by that (float64) mismatch (0 for transmission)."""
+    w64i, w64o = wi.astype(np.float64), wo.astype(np.float64)
+    h = w64i + w64o
+    h /= np.maximum(np.linalg.norm(h, axis=0), 1e-300)
+    di, do = np.sum(w64i * h, 0), np.sum(w64o * h, 0)
+    return np.where(w64i[2] * w64o[2] > 0, np.abs(di - do) / np.maximum(np.abs(di), 1e-300), 0)
+
+
 def _si(w):
     si = mi.SurfaceInteraction3f()
     si.wi = mi.Vector3f(*[float(c) for c in w])
@@ -224,16 +238,7 @@ def test_eval_and_pdf_match_mitsuba(spec):
         assert not np.any(f_ref) and not np.any(p_ref)
     else:
         assert (p_ref > 0).sum() > n // 5
-    # A reflection pair's pdf is defined by the inputs only to within the mismatch of
-    # wi·h and wo·h (h = normalize(wi + wo)), equal for exact unit vectors: float32 inputs
-    # near grazing mirror configurations make it ~1e-2, and the two codes use wi·h / wo·h
-    # differently, so the pdf tolerance widens by that (float64) mismatch.
-    w64i, w64o = wi.astype(np.float64), wo.astype(np.float64)
-    h = w64i + w64o
-    h /= np.maximum(np.linalg.norm(h, axis=0), 1e-300)
-    di, do = np.sum(w64i * h, 0), np.sum(w64o * h, 0)
-    mismatch = np.where(w64i[2] * w64o[2] > 0, np.abs(di - do) / np.maximum(np.abs(di), 1e-300), 0)
-    bad_f, bad_p = _close(f, f_ref), _close(p, p_ref, rtol=2e-4 + 2 * mismatch)
+    bad_f, bad_p = _close(f, f_ref), _close(p, p_ref, rtol=2e-4 + 2 * reflection_mismatch(wi, wo))
     assert bad_f.size == 0, (wi[:, bad_f[0]], wo[:, bad_f[0]], f[:, bad_f[0]], f_ref[:, bad_f[0]])
     assert bad_p.size == 0, (wi[:, bad_p[0]], wo[:, bad_p[0]], p[bad_p[0]], p_ref[bad_p[0]])
 

@@ -168,10 +168,11 @@ def node_rows(tree, tris):
     and a done row; ``tris``: the :func:`triangle.affine_rows` in tree order).
 
     Interior node: box ``lo`` (columns 0-2), ``hi`` (3-5), zeros. Leaf: one row per triangle,
-    its 14 affine columns. Columns 14 and 15 hold int32 bit patterns: the row to go to after
-    a missed box or a tested triangle, and the triangle index (-1 for an interior node). Row
-    ``M'`` is where traversal ends: a triangle row of zeros (its plane test never passes)
-    linked to itself, so a finished packet needs no mask.
+    its 14 columns that `triangle.intersect` reads (`triangle.TEST_COLUMNS`). Columns 14 and 15
+    hold int32 bit patterns: the row to go to after a missed box or a tested triangle, and
+    the triangle index (-1 for an interior node). Row ``M'`` is where traversal ends: a
+    triangle row of zeros (its plane test never passes) linked to itself, so a finished
+    packet needs no mask.
     """
     layouts = []
     for k in range(tree.skip.shape[0]):
@@ -191,7 +192,7 @@ def node_rows(tree, tris):
         node = np.repeat(leaves, c)                             # the leaf of each row
         j = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)  # its triangle in the leaf
         r = start[node] + j
-        rows[r, :14] = tris[first[node] + j, :14]
+        rows[r, :triangle.TEST_COLUMNS] = tris[first[node] + j, :triangle.TEST_COLUMNS]
         ints[r, 14] = r + 1                  # a leaf's miss link is the next position too
         ints[r, 15] = first[node] + j
         layouts.append(rows)

@@ -97,7 +97,7 @@ def _brute(accel, o, d, rs, t, any_hit):
     tris = jnp.pad(accel.tris, ((0, steps * unroll - accel.tris.shape[0]), (0, 0)))
 
     def test(i, rec):
-        m = [tris[i, k] for k in range(14)]
+        m = [tris[i, k] for k in range(triangle.TEST_COLUMNS)]
         if any_hit:
             return jnp.where(triangle.intersect(m, o, d, rs, rec)[0], -1.0, rec)
         hit, th, _, _ = triangle.intersect(m, o, d, rs, jnp.real(rec))
@@ -130,7 +130,7 @@ def _step(accel, node, rays, rec, any_hit):
         k = k + (end + 1) * ((d[0, :, 0] < 0).astype(jnp.int32) + 2 * (d[1, :, 0] < 0)
                               + 4 * (d[2, :, 0] < 0))
     row = accel.rows[k]
-    col = [row[:, c][:, None] for c in range(14)]
+    col = [row[:, c][:, None] for c in range(triangle.TEST_COLUMNS)]
     link = lax.bitcast_convert_type(row[:, 14], jnp.int32)
     prim = lax.bitcast_convert_type(row[:, 15], jnp.int32)
     leaf = prim >= 0
@@ -223,10 +223,12 @@ def intersect(accel: Accel, o, d, tmax) -> Hit:
 
 def _winner(tris, o, d, rs, t, prim):
     """The :class:`Hit` of ``(t, prim)``: barycentrics from one gather of the winning
-    triangle and one more test (same arithmetic, same t)."""
+    triangle and one more test (same arithmetic, same t), in the triangle's vertex order
+    (`triangle.barycentrics`)."""
     found = prim >= 0
     rows = tris[jnp.maximum(prim, 0)].T
-    _, _, b1, b2 = triangle.intersect(rows, o, d, rs, t)
+    _, _, ba, bb = triangle.intersect(rows, o, d, rs, t)
+    b1, b2 = triangle.barycentrics(rows[14], ba, bb)
     return Hit(jnp.where(found, t, jnp.inf), prim,
                jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
 

@@ -217,7 +217,7 @@ class _Compiled:
         film = self.example[1]
         stacked = lambda estimates: combine.combine(
             *(jnp.stack(field) for field in zip(*estimates)), mode)
-        example = _Estimate(film.sum, film.sum, film.samples, np.float32(0))
+        example = _Estimate(film.mean, film.mean, film.samples, np.float32(0))
         return self._ahead(("combination", n, mode), lambda: jax.jit(stacked).lower([example] * n))
 
 

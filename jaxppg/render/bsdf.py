@@ -409,7 +409,10 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
     p = jnp.where(rough, microfacet.visible_pdf(wi_up, m, alpha) * jac * lobe_p, lobe_p)
     p = jnp.where(is_diff, cos_o * warp.INV_PI, p)
 
-    valid = jnp.where(is_diel, cos_i != 0.0, (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
+    # a smooth dielectric at cos θi = 0 reflects (F = 1) tangentially, as Mitsuba 3's does; the
+    # rough one has no visible normal to sample there
+    valid = jnp.where(is_rd, cos_i != 0.0,
+                      is_diel | (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
     valid = valid & (p > 0.0) & (g1_o > 0.0)
     return (jnp.stack([wo[0], wo[1], wo[2] * s]), g1_o, jnp.where(valid, p, 0.0), valid, sel_r,
             dot_i, eta_ti)

@@ -46,20 +46,31 @@ RAY_EPSILON = 1500 * 2.0 ** -24
 SHADOW_EPSILON = 10 * RAY_EPSILON
 
 
-def spawn(p, ng, direction):
+def offset_floor(scene_scale):
+    """The length below which `spawn`'s offset stops shrinking with |p|: min(1, scene_scale),
+    ``scene_scale`` the largest |coordinate| of the scene's vertices. Mitsuba's offset uses 1,
+    which a scene whose coordinates reach 1 keeps; a smaller scene gets its own size, so that
+    its offsets shrink with it (at 1 in a scene of size 10⁻³ they would be 4 % of the scene and
+    leap over its gaps, such as a light 10⁻⁵ below the ceiling)."""
+    return jnp.minimum(1.0, scene_scale)
+
+
+def spawn(p, ng, direction, floor=1.0):
     """Ray origin for leaving ``p`` along ``direction``: p pushed off the surface along ±ng
-    by (1 + max|p_i|) · `RAY_EPSILON`, above the float32 error of p (Mitsuba's ``offset_p``)."""
-    scale = (1.0 + vecmath.max3(jnp.abs(p))) * RAY_EPSILON
+    by (floor + max|p_i|) · `RAY_EPSILON`, above the float32 error of p (with floor 1,
+    Mitsuba's ``offset_p``; the path tracer passes the scene's `offset_floor`)."""
+    scale = (floor + vecmath.max3(jnp.abs(p))) * RAY_EPSILON
     side = jnp.where(vecmath.dot(ng, direction) >= 0, 1.0, -1.0)
     return p + (side * scale) * ng
 
 
-def shadow_ray(p, ng, direction, target, distance):
-    """Origin, direction and ``tmax`` of the ray from ``p`` (pushed off by `spawn`) to the
-    point ``target`` at ``distance`` along ``direction``; aimed from the pushed origin so that
-    it reaches ``target`` at its full length, and stopped `SHADOW_EPSILON` (relative) short of
-    it, as Mitsuba's ``spawn_ray_to``. ``distance = inf`` (an environment) keeps ``direction``."""
-    origin = spawn(p, ng, direction)
+def shadow_ray(p, ng, direction, target, distance, floor=1.0):
+    """Origin, direction and ``tmax`` of the ray from ``p`` (pushed off by `spawn` with
+    ``floor``) to the point ``target`` at ``distance`` along ``direction``; aimed from the
+    pushed origin so that it reaches ``target`` at its full length, and stopped
+    `SHADOW_EPSILON` (relative) short of it, as Mitsuba's ``spawn_ray_to``.
+    ``distance = inf`` (an environment) keeps ``direction``."""
+    origin = spawn(p, ng, direction, floor)
     finite = jnp.isfinite(distance)
     to_target = jnp.where(finite, target - origin, direction)
     length = jnp.sqrt(vecmath.dot(to_target, to_target))

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from .. import accel, vecmath
 from ..guiding import mixture, records
 from . import bsdf, lights
-from .geometry import shadow_ray, spawn, surface_at
+from .geometry import offset_floor, shadow_ray, spawn, surface_at
 
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
 # (survival ≤ 0.99 per bounce: 0.99^4096 ≈ 1e-18).
@@ -146,6 +146,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
                      state.depth, index)
     d = state.direction
+    floor = offset_floor(scene.accel.scene_scale)
     # Dead lanes (the tail of a compacted batch) get tmax = 0: no traversal.
     hit = accel.intersect(scene.accel, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
     rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
@@ -185,7 +186,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
             p_dir = mixture.mis_pdf(guide, g, leaf, p_dir, em.direction)
         usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
         shadow_origin, shadow_direction, tmax = shadow_ray(s.p, s.ng, em.direction, em.point,
-                                                           em.distance)
+                                                           em.distance, floor)
         visible = usable & ~accel.occluded(scene.accel, shadow_origin, shadow_direction,
                                            jnp.where(usable, tmax, 0.0))
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
@@ -222,7 +223,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     survives = jnp.where(roulette, u[9] < survival, True)
     throughput = jnp.where(roulette, throughput / jnp.where(survival > 0, survival, 1.0), throughput)
     alive = active & survives & (vecmath.max3(throughput) > 0)
-    return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction), direction=vs.direction,
+    return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction, floor), direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
                   prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=state.records,
                   index=state.index), bounce
@@ -296,12 +297,14 @@ def _past_emitters(scene, origin, direction):
     in Mitsuba 3, directly visible area lights are skipped, so the camera sees what lies
     behind them). Each pass intersects the rays that still start in front of a light and
     restarts them just behind it, until none does."""
+    floor = offset_floor(scene.accel.scene_scale)
+
     def step(carry):
         count, o, pending = carry
         hit = accel.intersect(scene.accel, o, direction, jnp.where(pending, jnp.inf, 0.0))
         s = surface_at(scene.tris, hit)
         pending = pending & s.valid & lights.is_emitter(scene.lights, scene.tris, s.prim)
-        return count + 1, jnp.where(pending, spawn(s.p, s.ng, direction), o), pending
+        return count + 1, jnp.where(pending, spawn(s.p, s.ng, direction, floor), o), pending
 
     pending = jnp.ones(origin.shape[1:], bool)
     carry = (jnp.asarray(0, jnp.int32), origin, pending)
