@@ -68,6 +68,8 @@ def in_thread(work, stop=None):
         except BaseException as e:          # handed to the main thread below
             result["error"] = e
 
+    if stop:
+        raise NothingRendered(stop.reason)
     worker = threading.Thread(target=run, name=WORKER_NAME)
     worker.start()
     while worker.is_alive():
