@@ -365,7 +365,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
         raise interrupt.NothingRendered(cut)
     # a render cut short combines what it has by inverse variance, whatever the mode
     mode = params.sample_combination if cut is None else "inversevar"
-    combination = interrupt.in_thread(lambda: compiled.combination(len(kept), mode))
+    combination = compiled.combination(len(kept), mode)
     image, variance, weights = combination(list(kept))
     jax.block_until_ready((image, variance))
     render_seconds = elapsed()
