@@ -27,7 +27,7 @@ jaxppg supports:
 Left out where jaxppg knowingly differs from Mitsuba 3: pixel filters other than ``box``
 (jaxppg has only the box), rotation axes that are not unit length (Mitsuba 3 turns normals by
 such a rotation as if it were orthogonal; jaxppg warns and uses the true inverse transpose),
-and what the loader refuses (textures, Beckmann, …).
+and what the loader refuses (textures, anisotropic roughness, …).
 """
 from dataclasses import dataclass, field
 from pathlib import Path

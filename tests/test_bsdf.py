@@ -1,5 +1,7 @@
 """BSDFs: Mitsuba 3 parameters and defaults, agreement with Mitsuba 3 itself (an independent
 implementation), sampling that follows the pdf (chi-square), weight = f cos / pdf, energy."""
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,6 +36,7 @@ SAMPLE = _padded(bsdf.sample)
 CU = (0.200438, 0.924033, 1.10221)     # copper-like complex IOR, rgb
 CU_K = (3.91295, 2.45285, 2.14219)
 GGX = {"distribution": "ggx"}
+BECKMANN = {"distribution": "beckmann"}
 
 # (id, type, props, nested (type, props) or None)
 SPECS = [
@@ -60,6 +63,25 @@ SPECS = [
                                                 "specular_transmittance": (0.5, 0.7, 0.9)}, None),
     ("roughdielectric_0.8", "roughdielectric", {**GGX, "alpha": 0.8, "int_ior": 1.0,
                                                 "ext_ior": 1.33}, None),
+    # Mitsuba's default distribution is Beckmann
+    ("roughconductor_beckmann_default", "roughconductor", {}, None),
+    ("roughconductor_beckmann_0.01", "roughconductor", {**BECKMANN, "alpha": 0.01, "eta": CU,
+                                                        "k": CU_K}, None),
+    ("roughconductor_beckmann_0.05", "roughconductor", {**BECKMANN, "alpha": 0.05, "eta": CU,
+                                                        "k": CU_K}, None),
+    ("roughconductor_beckmann_0.3", "roughconductor", {**BECKMANN, "alpha": 0.3, "eta": 1.5,
+                                                       "k": 2.0}, None),
+    ("roughconductor_beckmann_0.8", "roughconductor", {**BECKMANN, "alpha": 0.8, "eta": CU,
+                                                       "k": CU_K}, None),
+    ("twosided_roughconductor_beckmann", "twosided", {},
+     ("roughconductor", {"alpha": 0.2, "eta": CU, "k": CU_K})),
+    ("roughdielectric_beckmann_default", "roughdielectric", {}, None),
+    ("roughdielectric_beckmann_0.02", "roughdielectric", {**BECKMANN, "alpha": 0.02,
+                                                          "int_ior": 1.33}, None),
+    ("roughdielectric_beckmann_0.3", "roughdielectric", {**BECKMANN, "alpha": 0.3,
+                                                         "int_ior": "diamond"}, None),
+    ("roughdielectric_beckmann_0.8", "roughdielectric", {**BECKMANN, "alpha": 0.8,
+                                                         "int_ior": 1.0, "ext_ior": 1.33}, None),
 ]
 SPEC_IDS = [s[0] for s in SPECS]
 
@@ -142,6 +164,24 @@ def _direction_pairs():
     return wi, wo
 
 
+def _peak_pairs(eta, n=150, seed=5):
+    """Pairs near the peaks of sharp lobes (Beckmann's fall off as e^{−tan²θm/α²}): wi random
+    above, wo mirrored or refracted (relative IOR ``eta``, mirrored under total internal
+    reflection) about normals tilted by about 0.003 to 0.3."""
+    rng = np.random.default_rng(seed)
+    wi = _unit(n, seed).astype(np.float64)
+    wi[2] = np.abs(wi[2])
+    m = np.concatenate([np.geomspace(3e-3, 0.3, n)[None] * rng.normal(size=(2, n)),
+                        np.ones((1, n))])
+    m /= np.linalg.norm(m, axis=0)
+    c = np.sum(wi * m, 0)
+    mirror = 2 * c * m - wi
+    k = 1 - (1 - c * c) / eta ** 2
+    refract = -wi / eta + m * (c / eta - np.sqrt(np.maximum(k, 0)))
+    wo = np.where(np.arange(n) % 2 & (k > 0), refract, mirror)
+    return wi.astype(np.float32), (wo / np.linalg.norm(wo, axis=0)).astype(np.float32)
+
+
 def reflection_mismatch(wi, wo):
     """``[N]``: how far the pairs ``[3, N]`` leave a reflection's pdf undetermined.
 
@@ -170,10 +210,12 @@ def test_mitsuba_defaults():
     assert d.kind == "diffuse" and d.reflectance == (0.5, 0.5, 0.5) and not d.twosided
     c = bsdf.make_material("conductor", {}, [])
     assert c.cond_eta == (0, 0, 0) and c.cond_k == (1, 1, 1) and c.reflectance == (1, 1, 1)
-    rc = bsdf.make_material("roughconductor", {"distribution": "ggx"}, [])
-    assert rc.alpha == pytest.approx(0.1)
+    for t in ("roughconductor", "roughdielectric"):
+        m = bsdf.make_material(t, {}, [])
+        assert m.alpha == pytest.approx(0.1) and m.beckmann
+        assert not bsdf.make_material(t, {"distribution": "GGX"}, []).beckmann
     for t in ("dielectric", "roughdielectric"):
-        m = bsdf.make_material(t, {"distribution": "ggx"} if t[0] == "r" else {}, [])
+        m = bsdf.make_material(t, {}, [])
         assert m.eta == pytest.approx(1.5046 / 1.000277)
         assert m.reflectance == (1, 1, 1) and m.transmittance == (1, 1, 1)
     assert bsdf.make_material("dielectric", {"int_ior": "Diamond", "ext_ior": "water"},
@@ -185,8 +227,8 @@ def test_mitsuba_defaults():
 
 @pytest.mark.parametrize("type_name,props,nested,words", [
     ("diffuse", {"foo": 1.0}, [], ["foo", "diffuse"]),
-    ("roughconductor", {}, [], ["distribution", "ggx", "beckmann"]),
-    ("roughdielectric", {"distribution": "beckmann"}, [], ["distribution", "ggx"]),
+    ("roughconductor", {"distribution": "phong"}, [], ["distribution", "ggx", "beckmann"]),
+    ("roughdielectric", {"distribution": 1.0}, [], ["distribution", "ggx", "beckmann"]),
     ("roughconductor", {**GGX, "alpha_u": 0.1, "alpha_v": 0.3}, [], ["alpha_u", "alpha_v"]),
     ("conductor", {"material": "Au"}, [], ["material", "eta", "k"]),
     ("dielectric", {"int_ior": "glass"}, [], ["int_ior", "glass", "bk7"]),
@@ -228,6 +270,9 @@ def _close(ours, ref, rtol=2e-4, scale_atol=1e-6):
 @pytest.mark.parametrize("spec", SPECS + RANDOM_SPECS, ids=SPEC_IDS + [s[0] for s in RANDOM_SPECS])
 def test_eval_and_pdf_match_mitsuba(spec):
     wi, wo = _direction_pairs()
+    material = _material(spec)
+    if material.beckmann:
+        wi, wo = (np.concatenate(p, 1) for p in zip((wi, wo), _peak_pairs(material.eta)))
     n = wi.shape[1]
     f, p = (np.asarray(x) for x in EVAL_PDF(_table(spec), jnp.zeros(n, jnp.int32),
                                             jnp.asarray(wi), jnp.asarray(wo)))
@@ -237,7 +282,7 @@ def test_eval_and_pdf_match_mitsuba(spec):
     if spec[0] in DELTA:   # no non-delta lobe: both are zero everywhere
         assert not np.any(f_ref) and not np.any(p_ref)
     else:
-        assert (p_ref > 0).sum() > n // 5
+        assert (p_ref > 0).sum() > n // (10 if material.beckmann else 5)   # sharp lobes
     bad_f, bad_p = _close(f, f_ref), _close(p, p_ref, rtol=2e-4 + 2 * reflection_mismatch(wi, wo))
     assert bad_f.size == 0, (wi[:, bad_f[0]], wo[:, bad_f[0]], f[:, bad_f[0]], f_ref[:, bad_f[0]])
     assert bad_p.size == 0, (wi[:, bad_p[0]], wo[:, bad_p[0]], p[bad_p[0]], p_ref[bad_p[0]])
@@ -269,7 +314,12 @@ def test_sample_matches_mitsuba(spec):
         np.testing.assert_allclose(np.asarray(s.pdf)[valid], pdf_ref[valid], rtol=2e-5, atol=1e-7)
         return
     f, p = (np.asarray(x) for x in EVAL_PDF(mats, mid, jnp.asarray(wi), jnp.asarray(wo_ref)))
-    assert _close(p[valid], pdf_ref[valid]).size == 0
+    # the sample's pdf (of the unrounded direction), or Mitsuba's pdf of the float32 direction
+    # we are given: sharp lobes at grazing wi make the two differ by ~4e-4
+    pdf_at = np.array([b.pdf(ctx, _si(wi[:, i]), mi.Vector3f(*wo_ref[:, i])) if valid[i] else 0.0
+                       for i in range(n)])
+    bad = np.intersect1d(_close(p[valid], pdf_ref[valid]), _close(p[valid], pdf_at[valid]))
+    assert bad.size == 0
     weight = f[:, valid] / p[valid]
     assert _close(weight, w_ref[:, valid], rtol=5e-4).size == 0
 
@@ -310,17 +360,33 @@ def _microfacet_normal_grid():
     return jnp.asarray(dirs[:, up]), dw[up]
 
 
+@pytest.mark.parametrize("beckmann", [False, True], ids=["ggx", "beckmann"])
 @pytest.mark.parametrize("alpha", [0.05, 0.3, 0.8])
 @pytest.mark.parametrize("theta", [0.0, 50.0, 85.0])
-def test_ggx_normalisation(alpha, theta):
-    """∫ D(m) cos θm dm = 1 and ∫ D_wi(m) dm = 1 (projected-area identity of Smith GGX)."""
+def test_microfacet_normalisation(alpha, theta, beckmann):
+    """∫ D(m) cos θm dm = 1 and ∫ D_wi(m) dm = 1 (projected-area identity of Smith masking;
+    to within Mitsuba's < 0.35 % fit of the Beckmann G1)."""
     m, dw = _microfacet_normal_grid()
     a = jnp.full(m.shape[1:], alpha, jnp.float32)
-    d = np.asarray(microfacet.ggx_d(m, a))
+    b = jnp.full(m.shape[1:], beckmann)
+    d = np.asarray(microfacet.d(m, a, b))
     assert abs(np.sum(d * np.asarray(m[2]) * dw) - 1.0) < 2e-3
     wi = jnp.asarray(np.repeat(_polar(theta)[:, None], m.shape[1], 1))
-    dv = np.asarray(microfacet.visible_pdf(wi, m, a))
-    assert abs(np.sum(dv * dw) - 1.0) < 3e-3
+    dv = np.asarray(microfacet.visible_pdf(wi, m, a, b))
+    assert abs(np.sum(dv * dw) - 1.0) < (4e-3 if beckmann else 3e-3)
+
+
+def test_beckmann_g1_fits_the_exact_smith_g1():
+    """Mitsuba's rational Beckmann G1 is within 0.35 % of 2 / (1 + erf a + e^{−a²}/(a√π))."""
+    a = np.geomspace(1e-3, 1.6, 400)
+    erf = np.array([math.erf(x) for x in a])
+    exact = 2.0 / (1.0 + erf + np.exp(-a * a) / (a * np.sqrt(np.pi)))
+    # v at 1/(α tan θ) = a with α = 1, seen from the front of m = z
+    v = jnp.asarray(np.stack([1.0 / np.sqrt(1.0 + a * a), 0 * a, a / np.sqrt(1.0 + a * a)]),
+                    jnp.float32)
+    g = np.asarray(microfacet.smith_g1(v, jnp.asarray(np.array([[0.0], [0.0], [1.0]])),
+                                       jnp.ones(a.size), jnp.ones(a.size, bool)))
+    np.testing.assert_allclose(g, exact, rtol=3.5e-3)
 
 
 def _sample_batch(spec, wi, n, seed):
@@ -358,23 +424,31 @@ def _check_follows_pdf(spec, theta, n=100_000, seed=0, significance=1e-3, sub_ph
     assert pval > significance, pval
 
 
-def _spec(type_name, alpha, **props):
+def _spec(type_name, alpha, distribution="ggx", **props):
     if type_name == "twosided":
         return ("twosided", "twosided", {}, ("diffuse", {"reflectance": 1.0}))
     if type_name == "diffuse":
         return ("diffuse", "diffuse", {"reflectance": 1.0}, None)
-    return (type_name, type_name, {**GGX, "alpha": alpha, **props}, None)
+    return (type_name, type_name, {"distribution": distribution, "alpha": alpha, **props}, None)
 
 
 FAST_CHI2 = [("diffuse", 0, 30.0), ("twosided", 0, 120.0), ("roughconductor", 0.3, 0.0),
              ("roughconductor", 0.05, 45.0), ("roughconductor", 0.8, 75.0),
              ("roughdielectric", 0.3, 40.0), ("roughdielectric", 0.05, 150.0),
              ("roughdielectric", 0.8, 100.0)]
+BECKMANN_CHI2 = [("roughconductor", 0.3, 0.0), ("roughconductor", 0.05, 45.0),
+                 ("roughconductor", 0.8, 80.0), ("roughdielectric", 0.3, 40.0),
+                 ("roughdielectric", 0.05, 150.0), ("roughdielectric", 0.8, 100.0)]
 
 
 @pytest.mark.parametrize("type_name,alpha,theta", FAST_CHI2)
 def test_sampling_follows_pdf(type_name, alpha, theta):
     _check_follows_pdf(_spec(type_name, alpha), theta)
+
+
+@pytest.mark.parametrize("type_name,alpha,theta", BECKMANN_CHI2)
+def test_beckmann_sampling_follows_pdf(type_name, alpha, theta):
+    _check_follows_pdf(_spec(type_name, alpha, "beckmann"), theta)
 
 
 @pytest.mark.slow

@@ -1,10 +1,11 @@
 """The BSDFs of the Mitsuba 3 subset: host-side construction and a branch-free device table.
 
-Kinds: ``diffuse``, ``conductor`` (smooth), ``roughconductor`` (GGX), ``dielectric`` (smooth),
-``roughdielectric`` (GGX); ``twosided`` is a flag on its nested material. Parameter names and
-defaults are Mitsuba 3's. Device functions work in the local shading frame (z = normal),
-``wi`` towards the previous vertex, ``wo`` the queried/sampled direction, and return
-``f(wi, wo) |cos θo|`` like Mitsuba's ``BSDF::eval`` in radiance mode.
+Kinds: ``diffuse``, ``conductor`` (smooth), ``roughconductor`` (Beckmann or GGX),
+``dielectric`` (smooth), ``roughdielectric`` (Beckmann or GGX); ``twosided`` is a flag on its
+nested material. Parameter names and defaults are Mitsuba 3's. Device functions work in the
+local shading frame (z = normal), ``wi`` towards the previous vertex, ``wo`` the
+queried/sampled direction, and return ``f(wi, wo) |cos θo|`` like Mitsuba's ``BSDF::eval``
+in radiance mode.
 """
 from dataclasses import dataclass, replace
 from typing import NamedTuple
@@ -48,7 +49,8 @@ class Material:
 
     ``reflectance`` is the diffuse albedo or the ``specular_reflectance`` factor; ``eta`` the
     relative IOR int/ext of a dielectric; ``cond_eta``/``cond_k`` the conductor's complex
-    IOR (Mitsuba's ``material="none"`` is eta = 0, k = 1, i.e. Fresnel = 1); ``alpha`` GGX.
+    IOR (Mitsuba's ``material="none"`` is eta = 0, k = 1, i.e. Fresnel = 1); ``alpha`` and
+    ``beckmann`` the microfacet roughness and distribution (Beckmann, else GGX) of rough kinds.
     """
     kind: str
     reflectance: tuple = (0.5, 0.5, 0.5)
@@ -57,6 +59,7 @@ class Material:
     eta: float = 1.0
     cond_eta: tuple = (0.0, 0.0, 0.0)
     cond_k: tuple = (1.0, 1.0, 1.0)
+    beckmann: bool = False
     twosided: bool = False
 
 
@@ -96,15 +99,13 @@ def _ior(type_name, name, value):
     return ior
 
 
-def _alpha(type_name, props):
-    """Isotropic GGX roughness (Mitsuba default 0.1); anisotropy is not supported."""
-    if "distribution" not in props:
-        raise ValueError(f"{type_name}: parameter 'distribution' is not given, and Mitsuba's "
-                         "default (beckmann) is not supported; set distribution=\"ggx\"")
-    dist = props["distribution"]
-    if not isinstance(dist, str) or dist.lower() != "ggx":
-        raise ValueError(f"{type_name}: parameter 'distribution'={dist!r} is not supported; "
-                         "set distribution=\"ggx\"")
+def _roughness(type_name, props):
+    """``(alpha, beckmann)``: isotropic roughness (Mitsuba default 0.1) and distribution
+    (Mitsuba default ``beckmann``, else ``ggx``); anisotropy is not supported."""
+    dist = props.get("distribution", "beckmann")
+    if not isinstance(dist, str) or dist.lower() not in ("beckmann", "ggx"):
+        raise ValueError(f"{type_name}: parameter 'distribution'={dist!r} is invalid; "
+                         "it must be \"beckmann\" or \"ggx\"")
     if "sample_visible" in props and not isinstance(props["sample_visible"], bool):
         raise ValueError(f"{type_name}: parameter 'sample_visible' must be a bool")
     if "alpha_u" in props or "alpha_v" in props:
@@ -122,7 +123,7 @@ def _alpha(type_name, props):
         alpha = _float(type_name, "alpha", props.get("alpha", 0.1))
     if alpha <= 0:
         raise ValueError(f"{type_name}: parameter 'alpha' must be positive, got {alpha}")
-    return alpha
+    return alpha, dist.lower() == "beckmann"
 
 
 def _conductor_ior(type_name, props):
@@ -143,8 +144,8 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
     """A :class:`Material` from a Mitsuba 3 ``<bsdf type=...>`` with parsed ``props``.
 
     Raises ``ValueError`` naming the parameter (and the BSDF type) for anything outside the
-    supported subset; the scene loader adds the file, line and element. GGX only (Mitsuba's
-    default beckmann is refused), isotropic; ``sample_visible`` is accepted but visible
+    supported subset; the scene loader adds the file, line and element. Rough kinds are
+    isotropic, Beckmann (Mitsuba's default) or GGX; ``sample_visible`` is accepted but visible
     normals are always sampled (same image, less noise); named conductors ("Au", ...) are
     refused in favour of explicit rgb ``eta``/``k``; ``twosided`` takes one non-transmissive
     BSDF and returns it with ``twosided=True``.
@@ -174,23 +175,27 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
     spec_r = _rgb(type_name, "specular_reflectance", props.get("specular_reflectance", 1.0))
     if type_name in ("conductor", "roughconductor"):
         eta, k = _conductor_ior(type_name, props)
-        alpha = _alpha(type_name, props) if type_name == "roughconductor" else 0.0
-        return Material(type_name, reflectance=spec_r, alpha=alpha, cond_eta=eta, cond_k=k)
+        alpha, beckmann = (_roughness(type_name, props) if type_name == "roughconductor"
+                           else (0.0, False))
+        return Material(type_name, reflectance=spec_r, alpha=alpha, cond_eta=eta, cond_k=k,
+                        beckmann=beckmann)
     int_ior = _ior(type_name, "int_ior", props.get("int_ior", "bk7"))
     ext_ior = _ior(type_name, "ext_ior", props.get("ext_ior", "air"))
     if int_ior == ext_ior:
         raise ValueError(f"{type_name}: parameters 'int_ior' and 'ext_ior' must differ")
     spec_t = _rgb(type_name, "specular_transmittance", props.get("specular_transmittance", 1.0))
-    alpha = _alpha(type_name, props) if type_name == "roughdielectric" else 0.0
+    alpha, beckmann = (_roughness(type_name, props) if type_name == "roughdielectric"
+                       else (0.0, False))
     return Material(type_name, reflectance=spec_r, transmittance=spec_t, alpha=alpha,
-                    eta=int_ior / ext_ior)
+                    eta=int_ior / ext_ior, beckmann=beckmann)
 
 
 class Materials(NamedTuple):
     """The material table on the device, indexed by material id (RGB rows are ``[3, M]``)."""
     kind: object          # int32 [M]
     twosided: object      # bool [M]
-    alpha: object         # float32 [M], GGX roughness (0 for smooth kinds)
+    alpha: object         # float32 [M], microfacet roughness (0 for smooth kinds)
+    beckmann: object      # bool [M], Beckmann (else GGX) distribution
     eta: object           # float32 [M], dielectric int_ior / ext_ior (1 otherwise)
     reflectance: object   # float32 [3, M], diffuse albedo or specular_reflectance
     transmittance: object  # float32 [3, M], specular_transmittance
@@ -210,6 +215,7 @@ def pack_materials(materials) -> Materials:
         kind=jnp.asarray(np.array([KINDS[m.kind] for m in materials], np.int32)),
         twosided=jnp.asarray(np.array([m.twosided for m in materials], bool)),
         alpha=jnp.asarray(np.array([m.alpha for m in materials], np.float32)),
+        beckmann=jnp.asarray(np.array([m.beckmann for m in materials], bool)),
         eta=jnp.asarray(np.array([m.eta for m in materials], np.float32)),
         reflectance=col("reflectance"), transmittance=col("transmittance"),
         cond_eta=col("cond_eta"), cond_k=col("cond_k"))
@@ -255,7 +261,8 @@ def _sign(x):
 def eval_pdf(mats, mid, wi, wo):
     """``(f(wi, wo) |cos θo| [3, N], pdf [N])``: both lobe quantities from one half-vector.
 
-    Diffuse: f cos = ρ cos θo / π, pdf = cos θo / π. GGX with the generalised half-vector
+    Diffuse: f cos = ρ cos θo / π, pdf = cos θo / π. Microfacet lobes (D, G1 from
+    `microfacet`) with the generalised half-vector
     m = ±normalize(wi + η wo) (η = 1 for reflection, the IOR ratio across the interface for
     transmission), G = G1(wi) G1(wo):
     reflection     f cos = F D G / (4 |cos θi|),
@@ -277,7 +284,7 @@ def eval_pdf_at(g, wi, wo):
 def _if_all_diffuse(diffuse, general, g, *args):
     """``diffuse(g, *args)`` when every ray's material is diffuse (checked at run time), else
     ``general(g, *args)``; both give the same values on diffuse rays, the first skips the
-    GGX and Fresnel arithmetic that the branch-free general form evaluates for every ray.
+    microfacet and Fresnel arithmetic that the branch-free general form evaluates for every ray.
     Being a conditional, it also computes its result once (see `vecmath.once`)."""
     return jax.lax.cond(jnp.all(g.kind == DIFFUSE), diffuse, general, g, *args)
 
@@ -311,9 +318,9 @@ def _eval_scalars(g, wi, wo):
     m = microfacet.unit(*(a + b * eta for a, b in zip(wi, wo)))
     m = tuple(c * _sign(m[2]) for c in m)
     dot_i, dot_o = dot(wi, m), dot(wo, m)
-    d = microfacet.ggx_d(m, alpha)
-    g1_i = microfacet.smith_g1(wi, m, alpha)
-    dg = d * g1_i * microfacet.smith_g1(wo, m, alpha)
+    d = microfacet.d(m, alpha, g.beckmann)
+    g1_i = microfacet.smith_g1(wi, m, alpha, g.beckmann)
+    dg = d * g1_i * microfacet.smith_g1(wo, m, alpha, g.beckmann)
     f_d = fresnel.dielectric(dot_i, g.eta)[0]
     abs_ci = jnp.maximum(jnp.abs(cos_i), 1e-30)
     denom2 = jnp.maximum(jnp.square(dot_i + eta * dot_o), 1e-30)
@@ -339,7 +346,7 @@ def _eval_scalars(g, wi, wo):
 def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
     """Importance-sample ``wo`` for ``wi``: ``u_lobe`` ``[N]`` picks the lobe, ``u_dir`` ``[2, N]``.
 
-    Diffuse: cosine hemisphere. GGX: a visible normal m of ±wi (the side of wi), then
+    Diffuse: cosine hemisphere. Rough kinds: a visible normal m of ±wi (the side of wi), then
     reflection or refraction about m; the rough dielectric reflects with probability F(wi·m).
     Smooth kinds use m = n. Weights: diffuse ρ; conductor F_c ρ_s G1(wo); dielectric
     ρ_s G1(wo) (reflection) or τ_s G1(wo) / η² (transmission), G1 = 1 for smooth kinds.
@@ -388,7 +395,7 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
     alpha = jnp.where(rough, g.alpha, 1.0)
 
     wi_up = tuple(c * _sign(cos_i) for c in wi)
-    m = microfacet.sample_visible(wi_up, alpha, u_dir)
+    m = microfacet.sample_visible(wi_up, alpha, u_dir, g.beckmann)
     m = (jnp.where(rough, m[0], 0.0), jnp.where(rough, m[1], 0.0), jnp.where(rough, m[2], 1.0))
     dot_i = dot(wi, m)
     f_d, cos_t, eta_it, eta_ti = fresnel.dielectric(dot_i, g.eta)
@@ -399,14 +406,14 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
                for cd, mc, ic in zip(wo_diffuse, m, wi))
     cos_o, dot_o = wo[2], dot(wo, m)
 
-    g1_o = jnp.where(rough, microfacet.smith_g1(wo, m, alpha), 1.0)
+    g1_o = jnp.where(rough, microfacet.smith_g1(wo, m, alpha, g.beckmann), 1.0)
 
     lobe_p = jnp.where(is_diel, jnp.where(sel_r, f_d, 1.0 - f_d), 1.0)
     # |dm/dwo| (wo is built from m here, so wo·m is as accurate as wi·m)
     jac = jnp.where(sel_r, 1.0 / jnp.maximum(4.0 * jnp.abs(dot_o), 1e-30),
                     eta_it * eta_it * jnp.abs(dot_o)
                     / jnp.maximum(jnp.square(dot_i + eta_it * dot_o), 1e-30))
-    p = jnp.where(rough, microfacet.visible_pdf(wi_up, m, alpha) * jac * lobe_p, lobe_p)
+    p = jnp.where(rough, microfacet.visible_pdf(wi_up, m, alpha, g.beckmann) * jac * lobe_p, lobe_p)
     p = jnp.where(is_diff, cos_o * warp.INV_PI, p)
 
     # a smooth dielectric at cos θi = 0 reflects (F = 1) tangentially, as Mitsuba 3's does; the
@@ -419,7 +426,7 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
 
 
 def is_smooth(g):
-    """``bool [N]``: the `gather`-ed material has a non-delta lobe (diffuse or GGX), so
+    """``bool [N]``: the `gather`-ed material has a non-delta lobe (diffuse or microfacet), so
     guiding applies."""
     kind = g.kind
     return (kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)
