@@ -1,10 +1,14 @@
 """Path-tracing throughput: jaxppg against Mitsuba 3 on the same scene, side by side.
 
-    python benchmarks/throughput.py [--scene scenes/cornell-box.xml] [--res 256] [--spp 64]
-                                    [--repeats 3] [--nee always]
+    python benchmarks/throughput.py [--scene scenes/cornell-box.xml | --scene large]
+                                    [--res 256] [--spp 64] [--repeats 3] [--nee always]
+                                    [--accel embree,bvh]
 
 Both render the same XML at the same resolution and spp; the time is until the pixels are
-in a numpy array. Mitsuba 3 runs its `llvm_ad_rgb` variant where LLVM ≥ 16 is found
+in a numpy array. jaxppg runs once per accelerator of ``--accel``; scene loading (parsing
+and the accelerator's build) is timed apart from rendering. ``--scene large`` generates the
+scene of `large_scene.py` (~1.3M triangles, ``--subdivisions`` sets its size) in a
+temporary folder. Mitsuba 3 runs its `llvm_ad_rgb` variant where LLVM ≥ 16 is found
 (DRJIT_LIBLLVM_PATH, or Debian's libllvm19 / 18 / 17 / 16), else `scalar_rgb`, and the
 table says which. Medians of `--repeats` runs (after one warm-up each) and their ratio.
 Mitsuba does not report rays, so its rays/s use jaxppg's measured rays per path (the same
@@ -14,6 +18,7 @@ import argparse
 import glob
 import os
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -45,49 +50,68 @@ def time_mitsuba(scene_path, res, spp, repeats):
         except (ImportError, RuntimeError):
             pass
     mi.set_variant(variant)
+    t0 = time.perf_counter()
     scene = mi.load_file(str(scene_path), res=str(res))
+    load = time.perf_counter() - t0
     np.asarray(mi.render(scene, spp=spp, seed=999))
     times = []
     for seed in range(repeats):
         t0 = time.perf_counter()
         np.asarray(mi.render(scene, spp=spp, seed=seed))
         times.append(time.perf_counter() - t0)
-    return variant, times
+    return variant, load, times
 
 
-def time_jaxppg(scene_path, res, spp, repeats, nee):
+def time_jaxppg(scene_path, res, spp, repeats, nee, accel):
+    """``(load seconds, first run's stats, the timed runs' stats)``."""
     import jaxppg
     from jaxppg.render.driver import render_path
-    scene = jaxppg.load_scene(scene_path, res=str(res))
+    t0 = time.perf_counter()
+    scene = jaxppg.load_scene(scene_path, accel=accel, res=str(res))
+    load = time.perf_counter() - t0
     _, first, _ = render_path(scene, spp=spp, nee=nee, seed=999)
     runs = [render_path(scene, spp=spp, nee=nee, seed=s)[1] for s in range(repeats)]
-    return first, runs
+    return load, first, runs
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default=str(ROOT / "scenes" / "cornell-box.xml"))
+    ap.add_argument("--subdivisions", type=int, default=8, help="size of --scene large")
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--nee", default="always", choices=("always", "never"))
+    ap.add_argument("--accel", default="embree,bvh", help="jaxppg accelerators, comma-separated")
     args = ap.parse_args()
-    paths = args.res * args.res * args.spp
+    with tempfile.TemporaryDirectory() as folder:
+        scene = args.scene
+        if scene == "large":
+            from large_scene import write_large_scene
+            scene = write_large_scene(folder, args.subdivisions)[0]
+        report(scene, args)
 
-    first, runs = time_jaxppg(args.scene, args.res, args.spp, args.repeats, args.nee)
-    jt = statistics.median(r["render_seconds"] for r in runs)
-    rays_per_path = statistics.median(r["rays"] for r in runs) / paths
-    variant, mt = time_mitsuba(args.scene, args.res, args.spp, args.repeats)
-    mt = statistics.median(mt)
+
+def report(scene, args):
     import jax
-    print(f"scene {Path(args.scene).name}, {args.res}x{args.res}, {args.spp} spp, nee {args.nee}, "
+    paths = args.res * args.res * args.spp
+    rows = []
+    for accel in args.accel.split(","):
+        load, first, runs = time_jaxppg(scene, args.res, args.spp, args.repeats, args.nee, accel)
+        rows.append((f"jaxppg {first['accel']}", load, statistics.median(r["render_seconds"] for r in runs),
+                     first))
+    rays_per_path = statistics.median(r["rays"] for r in runs) / paths
+    variant, load, mt = time_mitsuba(scene, args.res, args.spp, args.repeats)
+    mt = statistics.median(mt)
+    print(f"scene {Path(scene).name}, {args.res}x{args.res}, {args.spp} spp, nee {args.nee}, "
           f"{first['triangles']} triangles, {os.cpu_count()} cores, jax {jax.__version__} on {first['device']}")
-    print(f"{'renderer':<24}{'seconds':>10}{'Mpaths/s':>12}{'Mrays/s':>12}")
-    print(f"{'jaxppg':<24}{jt:>10.3f}{paths / jt / 1e6:>12.3f}{paths * rays_per_path / jt / 1e6:>12.3f}")
-    print(f"{'mitsuba ' + variant:<24}{mt:>10.3f}{paths / mt / 1e6:>12.3f}{paths * rays_per_path / mt / 1e6:>12.3f}")
-    print(f"ratio jaxppg / mitsuba paths/s: {mt / jt:.3f}   rays per path {rays_per_path:.2f}")
-    print(f"jaxppg compile seconds {first['compile_seconds']:.2f}; first image incl. compile "
-          f"{first['compile_seconds'] + first['render_seconds']:.2f} s")
+    print(f"{'renderer':<24}{'load s':>8}{'render s':>10}{'Mpaths/s':>10}{'Mrays/s':>10}"
+          f"{'vs Mitsuba':>12}{'compile s':>11}")
+    for name, load_s, seconds, stats in rows + [(f"mitsuba {variant}", load, mt, None)]:
+        compile_s = f"{stats['compile_seconds']:>11.2f}" if stats else ""
+        print(f"{name:<24}{load_s:>8.2f}{seconds:>10.3f}{paths / seconds / 1e6:>10.3f}"
+              f"{paths * rays_per_path / seconds / 1e6:>10.3f}{mt / seconds:>12.3f}{compile_s}")
+    print(f"rays per path {rays_per_path:.2f} (jaxppg's count, used for Mitsuba's rays/s too)")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ import numbers
 import warnings
 from pathlib import Path
 
+from .accel import resolve as resolve_accelerator
 from .errors import JaxppgError
 from .guiding import parameters
 from .guiding.integrator import render_ppg
@@ -17,13 +18,20 @@ DEFAULT_SCENE = BUNDLED_SCENES / "cornell-box.xml"
 INTEGRATORS = ("path", "ppg")
 
 
-def load_scene(path=None, **defaults) -> Scene:
+def load_scene(path=None, accel="auto", **defaults) -> Scene:
     """Load a Mitsuba 3 XML scene (the bundled Cornell box when ``path`` is None).
 
-    Keyword arguments override the file's ``<default name=... value=...>`` parameters,
-    e.g. ``load_scene("box.xml", spp=16, res=64)``.
+    ``accel``: the ray-query accelerator, ``auto`` (Embree on the CPU backend for scenes of
+    more than 512 triangles when the ``embreex`` package is installed, else the JAX BVH),
+    ``embree`` or ``bvh``.
+    Other keyword arguments override the file's ``<default name=... value=...>``
+    parameters, e.g. ``load_scene("box.xml", spp=16, res=64)``.
     """
-    return build_scene(load_description(str(path or DEFAULT_SCENE), **defaults))
+    try:
+        resolve_accelerator(accel)
+    except ValueError as e:
+        raise JaxppgError(str(e)) from None
+    return build_scene(load_description(str(path or DEFAULT_SCENE), **defaults), accel)
 
 
 def default_integrator(scene: Scene) -> str:

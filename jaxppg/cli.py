@@ -29,8 +29,10 @@ from .errors import JaxppgError
 
 # exit status of a render ended by a signal (the shell's 128 + signal number)
 EXIT_STATUS = {"SIGINT": 130, "SIGTERM": 143}
-# `--set` routes the guided integrator's reference parameter names there, the rest to XML.
+# `--set` routes the guided integrator's reference parameter names there, `accel` to the
+# scene loader, the rest to XML.
 PPG_PARAMETERS = tuple(parameters.REFERENCE_NAMES)
+ACCEL_PARAMETER = "accel"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -74,7 +76,8 @@ def _parser():
                         "kickstart is ppg only)")
     r.add_argument("--seed", type=_seed, default=0)
     r.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="a guided-integrator parameter or an XML <default> parameter")
+                   help="a guided-integrator parameter, accel=auto|embree|bvh (the ray-query "
+                        "accelerator) or an XML <default> parameter")
     r.add_argument("--out", help="output EXR (default: SCENE-NAME.exr here); a PNG is written beside it")
     r.add_argument("--stats", help="write the stats JSON here")
     return p
@@ -100,7 +103,7 @@ def _render(args):
     io.check_output(out.with_suffix(".png"), "--out (its PNG preview)")
     if args.stats:
         io.check_output(args.stats, "--stats")
-    scene = api.load_scene(scene_path, **defaults)
+    scene = api.load_scene(scene_path, accel=defaults.pop(ACCEL_PARAMETER, "auto"), **defaults)
     with interrupt.signals(interrupt.Stop()) as stop:
         image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
                                   integrator=args.integrator, nee=args.nee, seed=args.seed,
@@ -152,7 +155,9 @@ def main(argv=None):
 def run():
     """The ``jaxppg`` command: `main`'s status as the process's exit status."""
     status = main()
-    if interrupt.workers_running():      # stopped during a compilation that runs on
+    # a render stopped by a signal dropped the launch (or compilation) in flight, which runs
+    # on: leave without waiting for it (its output is not needed; the files are written)
+    if status in EXIT_STATUS.values() or interrupt.workers_running():
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(status)

@@ -1,4 +1,5 @@
-"""BVH build invariants and queries against an independent float64 numpy brute force."""
+"""Accelerator queries (JAX brute force, JAX BVH, Embree) against an independent float64
+numpy brute force, and the BVH's build invariants."""
 import jax
 import numpy as np
 import pytest
@@ -6,8 +7,14 @@ import trimesh
 
 from jaxppg.accel import build_bvh, intersect, occluded
 from jaxppg.accel.build import build_tree
+from jaxppg.accel.choice import build_embree
 
-METHODS = ["brute", "bvh"]
+METHODS = ["brute", "bvh", "embree"]
+
+
+def build(tris, method, **options):
+    """``(accel, order)`` of one of `METHODS`."""
+    return build_embree(*tris) if method == "embree" else build_bvh(*tris, method=method, **options)
 
 
 def reference(p0, p1, p2, o, d, tmax):
@@ -48,7 +55,7 @@ def random_rays(rng, n):
 
 
 def check_closest(tris, o, d, tmax, method, **options):
-    accel, order = build_bvh(*tris, method=method, **options)
+    accel, order = build(tris, method, **options)
     hit = jax.jit(intersect)(accel, o, d, tmax)
     t, prim, b1, b2 = (np.asarray(x) for x in hit)
     tr, ur, vr = reference(*tris, o, d, tmax)
@@ -81,11 +88,14 @@ def test_random_soup_matches_reference(method, ntri):
     assert 0.02 < miss < 0.98                           # both hits and misses exercised
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ["brute", "bvh"])
 def test_rays_leaving_a_surface_do_not_rehit_it(method):
+    """The JAX test never hits a triangle from an origin within rounding of its plane (Embree
+    may, at t ~ 0, as in Mitsuba 3: the path tracer's origins are pushed off, see
+    tests/test_embree.py)."""
     rng = np.random.default_rng(3)
     tris = soup(rng, 100, spread=2.0)
-    accel, order = build_bvh(*tris, method=method)
+    accel, order = build(tris, method)
     # Origins exactly on triangles (float32 barycentric points), leaving along +-normal.
     k = rng.integers(0, 100, 2000)
     u, v = rng.uniform(0, 0.5, (2, 2000))
@@ -118,11 +128,24 @@ def cube(rng):
     return m, [v[:, k] for k in range(3)]
 
 
+def grazing(mesh, edge, s, d):
+    """``bool [n]``: the ray of direction ``d [3, n]`` aimed at point ``s`` along ``edge [n, 2]``
+    (``s = 0``: its first vertex) touches the mesh on its silhouette: the faces around the
+    target face both towards the ray and away from it."""
+    faces = mesh.faces
+    out = np.zeros(len(edge), bool)
+    for i, (a, b) in enumerate(edge):
+        around = np.isin(faces, [a] if s[i] == 0.0 else [a, b]).sum(1) >= (1 if s[i] == 0.0 else 2)
+        facing = mesh.face_normals[around] @ d[:, i]
+        out[i] = facing.min() < 0 < facing.max()
+    return out
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_closed_cube_edges_and_vertices_never_leak(method):
     rng = np.random.default_rng(7)
     m, tris = cube(rng)
-    accel, _ = build_bvh(*tris, method=method)
+    accel, _ = build(tris, method)
     verts = m.vertices
     edges = m.edges_unique
     n = 6000
@@ -134,6 +157,9 @@ def test_closed_cube_edges_and_vertices_never_leak(method):
     centre = verts.mean(0)
     # A ray from outside a convex body aimed at a boundary point must hit it (at or before the
     # target); so must a ray from inside. One ray count for all queries: one compilation.
+    # Embree's watertight test may miss a ray that only grazes the body (aimed at a silhouette
+    # edge or vertex: rounded to float32 it passes just outside); the JAX test's widened edges
+    # take those too.
     outside = centre + 4.0 * (target - centre) + rng.normal(size=(n, 3)) * 3.0
     inside = centre + rng.uniform(-0.2, 0.2, (n, 3))
     find, occ = jax.jit(intersect), jax.jit(occluded)
@@ -142,8 +168,12 @@ def test_closed_cube_edges_and_vertices_never_leak(method):
         d = target - start
         o = start.astype(np.float32).T
         d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32).T
-        assert np.all(np.asarray(find(accel, o, d, tmax).prim) >= 0)
-        assert np.all(np.asarray(occ(accel, o, d, tmax)))
+        must = np.ones(n, bool)
+        if method == "embree" and start is outside:
+            must = ~grazing(m, e, s[:, 0], d)
+            assert must.mean() > 0.7
+        assert np.all(np.asarray(find(accel, o, d, tmax).prim)[must] >= 0)
+        assert np.all(np.asarray(occ(accel, o, d, tmax))[must])
     # From inside a closed mesh every direction hits.
     o = (centre + rng.uniform(-0.3, 0.3, (n, 3))).astype(np.float32).T
     d = rng.normal(size=(3, n))
@@ -163,7 +193,7 @@ def test_degenerate_triangles_never_hit(method):
     tris[1][col] = tris[0][col] + np.float32([0.25, 0.5, 0.75])
     tris[2][col] = tris[0][col] + np.float32([0.5, 1.0, 1.5])
     tris[0][3] = np.nan
-    accel, order = build_bvh(*tris, method=method)
+    accel, order = build(tris, method)
     assert sorted(order.tolist()) == list(range(80))
     o, d = random_rays(rng, 2000)
     tmax = np.full(2000, np.inf, np.float32)
@@ -178,11 +208,11 @@ def test_no_hit_where_tmax_is_not_positive(method):
     """0 < t < tmax: rays whose tmax is 0 or negative (dead lanes, unusable shadow rays)
     neither hit nor are occluded, and the others in their packets are unaffected."""
     rng = np.random.default_rng(8)
-    tris = soup(rng, 1000 if method == "bvh" else 100)
+    tris = soup(rng, 100 if method == "brute" else 1000)
     o, d = random_rays(rng, 1024)
     tmax = np.where(rng.uniform(size=1024) < 0.5, np.inf, rng.choice([0.0, -1.0, -np.inf], 1024))
     tmax = tmax.astype(np.float32)
-    accel, _ = build_bvh(*tris, method=method)
+    accel, _ = build(tris, method)
     hit = jax.jit(intersect)(accel, o, d, tmax)
     occ = np.asarray(jax.jit(occluded)(accel, o, d, tmax))
     off = tmax <= 0
@@ -195,7 +225,7 @@ def test_no_hit_where_tmax_is_not_positive(method):
 @pytest.mark.parametrize("method", METHODS)
 def test_empty_scene(method):
     empty = [np.zeros((0, 3), np.float32)] * 3
-    accel, order = build_bvh(*empty, method=method)
+    accel, order = build(empty, method)
     assert order.shape == (0,)
     o = np.zeros((3, 5), np.float32)
     d = np.tile(np.float32([[1], [0], [0]]), (1, 5))

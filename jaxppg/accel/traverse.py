@@ -18,7 +18,10 @@ Two strategies, chosen when the accelerator is built (``Accel.method``, static):
   at a time) and finished slots are then refilled from the queue of packets
   (:func:`_persistent`), so slow packets never hold the whole batch back.
 
-Both carry only ``(t, prim)``, packed as one complex64 (:func:`_record`); barycentrics are
+* ``"embree"``: Intel Embree on the host through a callback (:mod:`.embree`), which returns
+  the winning triangle (or the occlusion flag).
+
+The JAX strategies carry only ``(t, prim)``, packed as one complex64 (:func:`_record`); barycentrics are
 recomputed once for the winning triangle.
 Any-hit sets a ray's ``t`` to -1 at its first hit, which fails every further box and
 triangle test for it; a packet whose rays all hit is done. Hits require ``0 < t < tmax``;
@@ -33,7 +36,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .. import vecmath
-from . import triangle
+from . import embree, triangle
 
 BOX_SLACK = 1.0 + 4.0 * 2.0 ** -23   # widens slab exits against rounding (Ize 2013)
 
@@ -49,9 +52,11 @@ class Accel:
            depth-first layouts of ``M`` rows (layout k = octant of the ray direction);
            empty for brute force.
     scene_scale: float32 [] max |coordinate| over all vertices (edge tolerance).
-    method: "brute" or "bvh"; unroll: brute-force triangles per loop iteration;
+    method: "brute", "bvh" or "embree"; unroll: brute-force triangles per loop iteration;
     layouts: 8 (ordered) or 1; packet: rays per packet; slot_div: packets / slots
     (at least 64 slots); refill: steps between slot refills. All static.
+    geometry: int32 [] the Embree scene's registry id (``"embree"`` only), and ``host`` its
+    `embree.Geometry` (static; it keeps the Embree scene alive).
     """
     tris: jnp.ndarray
     rows: jnp.ndarray
@@ -62,6 +67,8 @@ class Accel:
     packet: int = dataclasses.field(metadata=dict(static=True))
     slot_div: int = dataclasses.field(metadata=dict(static=True))
     refill: int = dataclasses.field(metadata=dict(static=True))
+    geometry: jnp.ndarray = None
+    host: object = dataclasses.field(default=None, metadata=dict(static=True))
 
 
 class Hit(NamedTuple):
@@ -216,18 +223,20 @@ def intersect(accel: Accel, o, d, tmax) -> Hit:
     o = jnp.asarray(o, jnp.float32)
     d = jnp.asarray(d, jnp.float32)
     rs = triangle.ray_scale(o, accel.scene_scale)
-    run = _brute if accel.method == "brute" else _bvh
-    t, prim = run(accel, o, d, rs, t, False)
-    return vecmath.once(_winner, accel.tris, o, d, rs, t, prim)
+    if accel.method == "embree":
+        prim = embree.closest_prim(accel.geometry, o, d, t)
+    else:
+        prim = (_brute if accel.method == "brute" else _bvh)(accel, o, d, rs, t, False)[1]
+    return vecmath.once(_winner, accel.tris, o, d, rs, prim)
 
 
-def _winner(tris, o, d, rs, t, prim):
-    """The :class:`Hit` of ``(t, prim)``: barycentrics from one gather of the winning
-    triangle and one more test (same arithmetic, same t), in the triangle's vertex order
-    (`triangle.barycentrics`)."""
+def _winner(tris, o, d, rs, prim):
+    """The :class:`Hit` on triangle ``prim``: t and barycentrics from one gather of the
+    winning triangle and one more test (the traversal's arithmetic, so the same t), in the
+    triangle's vertex order (`triangle.barycentrics`)."""
     found = prim >= 0
     rows = tris[jnp.maximum(prim, 0)].T
-    _, _, ba, bb = triangle.intersect(rows, o, d, rs, t)
+    _, t, ba, bb = triangle.intersect(rows, o, d, rs, jnp.inf)
     b1, b2 = triangle.barycentrics(rows[14], ba, bb)
     return Hit(jnp.where(found, t, jnp.inf), prim,
                jnp.where(found, b1, 0.0), jnp.where(found, b2, 0.0))
@@ -242,6 +251,8 @@ def occluded(accel: Accel, o, d, tmax):
     t = jnp.where(tmax > 0, tmax, -1.0)
     o = jnp.asarray(o, jnp.float32)
     d = jnp.asarray(d, jnp.float32)
+    if accel.method == "embree":
+        return embree.any_hit(accel.geometry, o, d, t) & (tmax > 0)
     rs = triangle.ray_scale(o, accel.scene_scale)
     run = _brute if accel.method == "brute" else _bvh
     return (run(accel, o, d, rs, t, True)[0] < 0) & (tmax > 0)

@@ -87,6 +87,7 @@ def run_stats(scene, integrator, settings, samples, requested_spp, stop_reason, 
         "paths_per_second": float(samples.sum(dtype=np.float64)) / max(render_seconds, 1e-9),
         "device": device_name(), "nee": nee, "seed": seed, "max_depth": settings.max_depth,
         "rr_depth": settings.rr_depth, "rays": rays, "triangles": scene.num_triangles,
+        "accel": scene.arrays.accel.method,
     }
 
 

@@ -76,10 +76,11 @@ def _placeholder_triangle(d):
                    bsdfs=list(d.bsdfs) or [bsdf.Material("diffuse")])
 
 
-def build_scene(description) -> Scene:
-    """Build the BVH and the device arrays for a `SceneDescription`."""
+def build_scene(description, accelerator="auto") -> Scene:
+    """Build the ray-query accelerator (`accel.build_accel`: ``auto``, ``embree`` or ``bvh``)
+    and the device arrays for a `SceneDescription`."""
     d = description if len(description.p0) else _placeholder_triangle(description)
-    bvh, order = accel.build_bvh(d.p0, d.p1, d.p2)
+    bvh, order = accel.build_accel(d.p0, d.p1, d.p2, accelerator)
     p0, p1, p2 = (np.asarray(v, np.float64)[order] for v in (d.p0, d.p1, d.p2))
     e1, e2 = p1 - p0, p2 - p0
     cross = np.cross(e1, e2)
