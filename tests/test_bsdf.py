@@ -1,5 +1,6 @@
 """BSDFs: Mitsuba 3 parameters and defaults, agreement with Mitsuba 3 itself (an independent
-implementation), sampling that follows the pdf (chi-square), weight = f cos / pdf, energy."""
+implementation), sampling that follows the pdf (chi-square), weight = f cos / pdf, energy,
+and a plastic's delta lobe at a guided vertex."""
 import math
 
 import jax
@@ -7,6 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxppg import vecmath
+from jaxppg.guiding import mixture, sdtree
 from jaxppg.render import bsdf, fresnel, microfacet
 from sphere_chi2 import fine_grid, sphere_fit_pvalue
 
@@ -82,6 +85,26 @@ SPECS = [
                                                          "int_ior": "diamond"}, None),
     ("roughdielectric_beckmann_0.8", "roughdielectric", {**BECKMANN, "alpha": 0.8,
                                                          "int_ior": 1.0, "ext_ior": 1.33}, None),
+    ("plastic_default", "plastic", {}, None),
+    ("plastic_rgb_nonlinear", "plastic", {"diffuse_reflectance": (0.8, 0.3, 0.1), "int_ior": 1.7,
+                                          "specular_reflectance": (0.9, 0.7, 0.5),
+                                          "nonlinear": True}, None),
+    ("plastic_inverted", "plastic", {"int_ior": 1.2, "ext_ior": "water",
+                                     "diffuse_reflectance": 0.9}, None),
+    ("twosided_plastic", "twosided", {}, ("plastic", {"diffuse_reflectance": (0.2, 0.4, 0.6)})),
+    ("roughplastic_default", "roughplastic", {}, None),
+    ("roughplastic_0.05", "roughplastic", {**GGX, "alpha": 0.05, "int_ior": "bk7"}, None),
+    ("roughplastic_0.3_nonlinear", "roughplastic",
+     {**GGX, "alpha": 0.3, "diffuse_reflectance": (0.2, 0.9, 0.4), "specular_reflectance": 0.7,
+      "nonlinear": True}, None),
+    ("roughplastic_0.8", "roughplastic", {**GGX, "alpha": 0.8, "int_ior": 2.0,
+                                          "diffuse_reflectance": 0.1}, None),
+    ("roughplastic_beckmann_0.02", "roughplastic", {**BECKMANN, "alpha": 0.02, "int_ior": 1.33},
+     None),
+    ("roughplastic_beckmann_inverted", "roughplastic",
+     {**BECKMANN, "alpha": 0.5, "int_ior": 1.2, "ext_ior": 1.6, "nonlinear": True,
+      "diffuse_reflectance": (0.9, 0.5, 0.1)}, None),
+    ("twosided_roughplastic", "twosided", {}, ("roughplastic", {**GGX, "alpha": 0.2})),
 ]
 SPEC_IDS = [s[0] for s in SPECS]
 
@@ -223,6 +246,28 @@ def test_mitsuba_defaults():
     assert bsdf.make_material("diffuse", {"reflectance": 0.25}, []).reflectance == (0.25,) * 3
     assert bsdf.make_material("roughconductor", {**GGX, "alpha_u": 0.2, "alpha_v": 0.2},
                               []).alpha == pytest.approx(0.2)
+    for t in ("plastic", "roughplastic"):
+        m = bsdf.make_material(t, {}, [])
+        assert m.diffuse == (0.5,) * 3 and m.reflectance == (1, 1, 1) and not m.nonlinear
+        assert m.eta == pytest.approx(1.49 / 1.000277)          # polypropylene in air
+        assert m.specular_weight == pytest.approx(1 / 1.5)      # mean ρ_s / (mean ρ_d + mean ρ_s)
+    assert bsdf.make_material("plastic", {}, []).internal == pytest.approx(
+        fresnel.diffuse_reflectance(1.000277 / 1.49))
+    m = bsdf.make_material("roughplastic", {}, [])
+    assert m.alpha == pytest.approx(0.1) and m.beckmann and len(m.transmittance_table) == 64
+    m = bsdf.make_material("plastic", {"diffuse_reflectance": (0.1, 0.2, 0.3),
+                                       "specular_reflectance": 0.4}, [])
+    assert m.specular_weight == pytest.approx(0.4 / 0.6)
+
+
+def test_diffuse_fresnel_reflectance_is_mitsubas():
+    """Mitsuba's fits, and the hemispherical average of F they approximate (within 1 %)."""
+    mu = np.linspace(0, 1, 20001)[1:]
+    for eta in (0.4, 1 / 1.49, 0.95, 1.0, 1.2, 1.49, 2.4, 6.0):
+        ours = fresnel.diffuse_reflectance(eta)
+        assert ours == pytest.approx(mi.fresnel_diffuse_reflectance(eta), rel=1e-6, abs=1e-6)
+        f = np.asarray(fresnel.dielectric(jnp.asarray(mu, jnp.float32), jnp.float32(eta))[0])
+        assert ours == pytest.approx(np.mean(f * 2 * mu), rel=1e-2, abs=1e-3)
 
 
 @pytest.mark.parametrize("type_name,props,nested,words", [
@@ -238,7 +283,13 @@ def test_mitsuba_defaults():
     ("roughconductor", {**GGX, "alpha": -0.1}, [], ["alpha"]),
     ("twosided", {}, [("dielectric", {})], ["twosided", "dielectric"]),
     ("twosided", {}, [], ["twosided"]),
-    ("plastic", {}, [], ["plastic"]),
+    ("blendbsdf", {}, [], ["blendbsdf"]),
+    ("plastic", {"alpha": 0.1}, [], ["alpha", "plastic"]),
+    ("plastic", {"reflectance": 0.5}, [], ["reflectance", "plastic"]),
+    ("plastic", {"nonlinear": 1.0}, [], ["nonlinear"]),
+    ("roughplastic", {"int_ior": 1.5, "ext_ior": 1.5}, [], ["int_ior", "ext_ior"]),
+    ("roughplastic", {"alpha_u": 0.1, "alpha_v": 0.3}, [], ["alpha_u", "alpha_v"]),
+    ("roughplastic", {"distribution": "phong"}, [], ["distribution"]),
 ])
 def test_unsupported_input_names_the_parameter(type_name, props, nested, words):
     inner = [bsdf.make_material(t, p, []) for t, p in nested]
@@ -282,7 +333,8 @@ def test_eval_and_pdf_match_mitsuba(spec):
     if spec[0] in DELTA:   # no non-delta lobe: both are zero everywhere
         assert not np.any(f_ref) and not np.any(p_ref)
     else:
-        assert (p_ref > 0).sum() > n // (10 if material.beckmann else 5)   # sharp lobes
+        # sharp lobes, and total reflection off a coating of lower IOR than outside
+        assert (p_ref > 0).sum() > n // (10 if material.beckmann or material.eta < 1 else 5)
     bad_f, bad_p = _close(f, f_ref), _close(p, p_ref, rtol=2e-4 + 2 * reflection_mismatch(wi, wo))
     assert bad_f.size == 0, (wi[:, bad_f[0]], wo[:, bad_f[0]], f[:, bad_f[0]], f_ref[:, bad_f[0]])
     assert bad_p.size == 0, (wi[:, bad_p[0]], wo[:, bad_p[0]], p[bad_p[0]], p_ref[bad_p[0]])
@@ -291,7 +343,8 @@ def test_eval_and_pdf_match_mitsuba(spec):
 @pytest.mark.parametrize("spec", SPECS + RANDOM_SPECS, ids=SPEC_IDS + [s[0] for s in RANDOM_SPECS])
 def test_sample_matches_mitsuba(spec):
     """Non-delta: at Mitsuba's sampled directions our pdf equals its pdf and our f cos / pdf
-    its weight. Delta: the same uniforms give the same direction, weight and probability."""
+    its weight. Delta: the same uniforms give the same lobe, direction, weight and
+    probability (for a plastic, ``u_lobe`` picks its specular lobe as Mitsuba's sample1)."""
     n = 300
     rng = np.random.default_rng(3)
     wi = np.concatenate([_unit(n - 3, 4), np.stack([_polar(0), _polar(89.5), _polar(160)], 1)], 1)
@@ -302,17 +355,23 @@ def test_sample_matches_mitsuba(spec):
     wo_ref = np.array([r[0].wo for r in ref], np.float32).T
     pdf_ref = np.array([r[0].pdf for r in ref])
     w_ref = np.array([r[1] for r in ref]).T
+    delta_ref = np.array([bool(int(r[0].sampled_type) & int(mi.BSDFFlags.Delta)) for r in ref])
     valid = np.any(w_ref > 0, axis=0)
     assert valid.sum() > n // 4
     mats, mid = _table(spec), jnp.zeros(n, jnp.int32)
+    s = SAMPLE(mats, mid, jnp.asarray(wi), jnp.asarray(u[0]), jnp.asarray(u[1:]))
+    assert np.array_equal(np.asarray(s.delta)[valid], delta_ref[valid])
+    on_delta = valid & delta_ref
+    np.testing.assert_allclose(np.asarray(s.wo)[:, on_delta], wo_ref[:, on_delta], atol=2e-6)
+    np.testing.assert_allclose(np.asarray(s.weight)[:, on_delta], w_ref[:, on_delta], rtol=2e-5,
+                               atol=1e-7)
+    np.testing.assert_allclose(np.asarray(s.pdf)[on_delta], pdf_ref[on_delta], rtol=2e-5, atol=1e-7)
     if spec[0] in DELTA:
-        s = SAMPLE(mats, mid, jnp.asarray(wi), jnp.asarray(u[0]), jnp.asarray(u[1:]))
         assert np.all(np.asarray(s.delta))
         assert np.array_equal(np.any(np.asarray(s.weight) > 0, axis=0), valid)
-        np.testing.assert_allclose(np.asarray(s.wo)[:, valid], wo_ref[:, valid], atol=2e-6)
         np.testing.assert_allclose(np.asarray(s.weight), w_ref, rtol=2e-5, atol=1e-7)
-        np.testing.assert_allclose(np.asarray(s.pdf)[valid], pdf_ref[valid], rtol=2e-5, atol=1e-7)
         return
+    valid = valid & ~delta_ref
     f, p = (np.asarray(x) for x in EVAL_PDF(mats, mid, jnp.asarray(wi), jnp.asarray(wo_ref)))
     # the sample's pdf (of the unrounded direction), or Mitsuba's pdf of the float32 direction
     # we are given: sharp lobes at grazing wi make the two differ by ~4e-4
@@ -409,7 +468,7 @@ def _pdf_at(mats, wi):
 def _check_follows_pdf(spec, theta, n=100_000, seed=0, significance=1e-3, sub_phi=16):
     wi = _polar(theta)
     mats, s = _sample_batch(spec, wi, n, seed)
-    valid = np.asarray(s.pdf) > 0
+    valid = (np.asarray(s.pdf) > 0) & ~np.asarray(s.delta)   # the smooth lobes' samples
 
     pval, integral = sphere_fit_pvalue(_pdf_at(mats, wi), np.asarray(s.wo), valid, sub=sub_phi)
     frac = valid.mean()
@@ -451,6 +510,20 @@ def test_beckmann_sampling_follows_pdf(type_name, alpha, theta):
     _check_follows_pdf(_spec(type_name, alpha, "beckmann"), theta)
 
 
+PLASTIC_CHI2 = [("plastic", {}, 30.0), ("plastic", {"int_ior": 1.2, "ext_ior": 1.5}, 45.0),
+                ("roughplastic", {**GGX, "alpha": 0.3}, 40.0),
+                ("roughplastic", {**GGX, "alpha": 0.05, "diffuse_reflectance": 0.1}, 20.0),
+                ("roughplastic", {"alpha": 0.2, "nonlinear": True}, 70.0),
+                ("roughplastic", {**GGX, "alpha": 0.8, "int_ior": 2.2}, 85.0)]
+
+
+@pytest.mark.parametrize("type_name,props,theta", PLASTIC_CHI2)
+def test_plastic_sampling_follows_pdf(type_name, props, theta):
+    """The smooth lobes' samples (a smooth plastic's base; both of a rough plastic's lobes)
+    follow the non-delta pdf, which integrates to the probability of sampling them."""
+    _check_follows_pdf((type_name, type_name, props, None), theta)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("alpha", [0.05, 0.3, 0.8])
 @pytest.mark.parametrize("theta", [0.0, 30.0, 60.0, 80.0, 86.0, 120.0, 175.0])
@@ -484,9 +557,11 @@ def test_weight_is_eval_over_pdf(spec):
     s = SAMPLE(mats, mid, wi, jnp.asarray(rng.random(n, np.float32)),
                jnp.asarray(rng.random((2, n), np.float32)))
     f, p = (np.asarray(x) for x in EVAL_PDF(mats, mid, wi, s.wo))
-    valid = np.asarray(s.pdf) > 0
-    assert valid.sum() > n // 4 and not np.any(np.asarray(s.delta))
-    assert np.all(np.asarray(s.weight)[:, ~valid] == 0)
+    delta = np.asarray(s.delta)
+    valid = (np.asarray(s.pdf) > 0) & ~delta
+    # only the smooth plastic has a delta lobe besides its smooth one
+    assert valid.sum() > n // 4 and np.any(delta) == (_material(spec).kind == "plastic")
+    assert np.all(np.asarray(s.weight)[:, np.asarray(s.pdf) == 0] == 0)
     np.testing.assert_allclose(np.asarray(s.pdf)[valid], p[valid], rtol=2e-3)
     np.testing.assert_allclose(np.asarray(s.weight)[:, valid], f[:, valid] / p[valid], rtol=2e-3)
 
@@ -581,3 +656,47 @@ def test_mixed_table_selects_per_item():
         for a, b in zip(s, s1):
             np.testing.assert_allclose(np.asarray(a)[..., sel], np.asarray(b), rtol=1e-5,
                                        atol=1e-6)
+
+
+# ------------------------------------------------------------------ a plastic at a guided vertex
+
+@jax.jit
+def _guided_plastic_draws(u):
+    """`mixture.sample` at smooth-plastic vertices (normal +z, wi 60° off it) under a built
+    one-leaf guide with an empty, hence uniform (1/4π), D-tree and α = 0.4, with uniforms
+    ``u [6, N]``; and the plain BSDF samples of the same ``u_lobe``, ``u_dir``."""
+    n = u.shape[1]
+    tree = sdtree.new(np.zeros(3), np.ones(3))
+    guide = mixture.make_guide(tree, jnp.full(tree.s_child.shape, 0.4, jnp.float32),
+                               jnp.asarray(True), jnp.asarray(False))
+    mats = bsdf.pack_materials([bsdf.make_material("plastic", {"diffuse_reflectance": 0.6}, [])])
+    g = bsdf.gather(mats, jnp.zeros(n, jnp.int32))
+    normal = jnp.broadcast_to(jnp.array([[0.0], [0.0], [1.0]]), (3, n))
+    frame = (*vecmath.orthonormal_basis(normal), normal)
+    wi = jnp.broadcast_to(jnp.asarray(_polar(60.0))[:, None], (3, n))
+    vs = mixture.sample(guide, g, jnp.zeros(n, jnp.int32), frame, wi, u[0], u[1], u[2:4], u[4:6])
+    f, p = bsdf.eval_pdf_at(g, wi, vecmath.to_local(vs.direction, *frame))
+    return vs, bsdf.sample_at(g, wi, u[1], u[2:4]), f, p
+
+
+def test_plastic_delta_lobe_at_a_guided_vertex():
+    """A guided vertex's BSDF sample from a delta lobe is not a mixture sample (as in the PPG
+    reference): probability α P_spec, weight the lobe's / α, p_bsdf = P_spec, p_guide = 0,
+    delta. Every other sample has weight f cos / p_final, p_final = α p_bsdf + (1 − α)/4π,
+    and the mean weight is the BSDF's albedo, that of its own samples."""
+    n, a = 1 << 16, 0.4
+    u = jnp.asarray(np.random.default_rng(13).random((6, n)), jnp.float32)
+    vs, bs, f, p = (jax.tree_util.tree_map(np.asarray, x) for x in _guided_plastic_draws(u))
+    delta = (np.asarray(u[0]) < a) & bs.delta
+    assert 0.01 < delta.mean() < 0.2 and np.array_equal(vs.delta, delta)
+    np.testing.assert_allclose(vs.pdf[delta], a * bs.pdf[delta], rtol=1e-6)
+    np.testing.assert_allclose(vs.weight[:, delta], bs.weight[:, delta] / a, rtol=1e-6)
+    np.testing.assert_allclose(vs.f_cos[:, delta], bs.weight[:, delta] * bs.pdf[delta], rtol=1e-6)
+    assert np.all(vs.p_bsdf[delta] == bs.pdf[delta]) and np.all(vs.p_guide[delta] == 0)
+    mixed = ~delta
+    p_final = a * p[mixed] + (1 - a) / (4 * np.pi)
+    np.testing.assert_allclose(vs.pdf[mixed], p_final, rtol=1e-4)
+    np.testing.assert_allclose(vs.weight[:, mixed], f[:, mixed] / p_final, rtol=1e-4, atol=1e-7)
+    w, w_bsdf = vs.weight[0].astype(np.float64), bs.weight[0].astype(np.float64)
+    z = (w.mean() - w_bsdf.mean()) / np.sqrt((w.var() + w_bsdf.var()) / n)
+    assert abs(z) < 5, (w.mean(), w_bsdf.mean())

@@ -479,8 +479,8 @@ def test_missing_version_and_unknown_tags(tmp_path):
 @pytest.mark.parametrize("body, marker, fragments", [
     ('<shape type="sphere"/>', "sphere", ("<shape type=\"sphere\">", "unsupported shape type")),
     ('<integrator type="volpath"/>', "volpath", ("<integrator type=\"volpath\">",)),
-    ('<shape type="cube"><bsdf type="plastic"/></shape>', "plastic",
-     ("<bsdf type=\"plastic\">", "plastic")),
+    ('<shape type="cube"><bsdf type="blendbsdf"/></shape>', "blendbsdf",
+     ("<bsdf type=\"blendbsdf\">", "blendbsdf")),
     ('<emitter type="point"/>', "point", ("<emitter type=\"point\">",)),
     ('<shape type="rectangle">\n<float name="radius" value="1"/></shape>', "radius",
      ("<float name=\"radius\"", "unsupported parameter 'radius'")),

@@ -3,8 +3,14 @@
 With probability α the BSDF is sampled, otherwise the vertex's spatial leaf's sampling
 D-tree; either way the direction's density is p_final = α p_bsdf + (1 − α) p_guide and its
 weight f·cos / p_final (0 for a draw the BSDF sampler rejected: p_bsdf is the density of the
-draws that succeed). Delta-only BSDFs (and every vertex while the SD-tree is not built
-yet) sample the BSDF alone: p_final = p_bsdf, p_guide = 0.
+draws that succeed), p_bsdf being the density of the BSDF's non-delta lobes. Delta-only BSDFs
+(and every vertex while the SD-tree is not built yet) sample the BSDF alone:
+p_final = p_bsdf, p_guide = 0.
+
+A BSDF with both kinds of lobe (a smooth plastic) is guided, and its BSDF sample may come
+from a delta lobe of probability P: the guide cannot draw that direction, so, as in the PPG
+reference, it is not a mixture sample: its probability is α P, its weight the lobe's weight
+/ α, p_bsdf = P and p_guide = 0, and it counts as a delta sample (no MIS of what it hits).
 """
 from typing import NamedTuple
 
@@ -35,8 +41,8 @@ def make_guide(tree, alpha, built, nee_on, tables=None) -> Guide:
 
 class VertexSample(NamedTuple):
     direction: jnp.ndarray  # [3, N] world
-    weight: jnp.ndarray     # [3, N] f·cos / p_final (delta: the lobe's weight)
-    pdf: jnp.ndarray        # [N] p_final (delta: the lobe probability)
+    weight: jnp.ndarray     # [3, N] f·cos / p_final (delta: the lobe's weight, / α if guided)
+    pdf: jnp.ndarray        # [N] p_final (delta: the lobe probability, × α if guided)
     delta: jnp.ndarray      # [N] bool
     f_cos: jnp.ndarray      # [3, N] f·cos (delta: weight · lobe probability)
     p_bsdf: jnp.ndarray     # [N]
@@ -75,12 +81,15 @@ def sample(guide: Guide, g, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -
     # draws that succeed, so weighting the direction by f·cos / p_final would count it twice
     ok = (p_final > 0) & (use_guide | (bs.pdf > 0))
     weight = jnp.where(ok, f_cos / jnp.where(ok, p_final, 1.0), 0.0)
+    delta = bs.delta & ~use_guide
+    mixed = guided & ~delta            # a mixture sample; else the BSDF's alone
+    scale = jnp.where(guided, a, 1.0)  # a guided vertex chose the BSDF with probability α
     return VertexSample(
         direction=direction,
-        weight=jnp.where(guided, weight, bs.weight),
-        pdf=jnp.where(guided, p_final, bs.pdf),
-        delta=bs.delta,
-        f_cos=jnp.where(guided, f_cos, bs.weight * bs.pdf),
-        p_bsdf=jnp.where(guided, p_bsdf, bs.pdf),
-        p_guide=jnp.where(guided, p_guide, 0.0),
+        weight=jnp.where(mixed, weight, bs.weight / jnp.where(scale > 0, scale, 1.0)),
+        pdf=jnp.where(mixed, p_final, scale * bs.pdf),
+        delta=delta,
+        f_cos=jnp.where(mixed, f_cos, bs.weight * bs.pdf),
+        p_bsdf=jnp.where(mixed, p_bsdf, bs.pdf),
+        p_guide=jnp.where(mixed, p_guide, 0.0),
         leaf=leaf)

@@ -1,11 +1,18 @@
 """The BSDFs of the Mitsuba 3 subset: host-side construction and a branch-free device table.
 
 Kinds: ``diffuse``, ``conductor`` (smooth), ``roughconductor`` (Beckmann or GGX),
-``dielectric`` (smooth), ``roughdielectric`` (Beckmann or GGX); ``twosided`` is a flag on its
-nested material. Parameter names and defaults are Mitsuba 3's. Device functions work in the
-local shading frame (z = normal), ``wi`` towards the previous vertex, ``wo`` the
-queried/sampled direction, and return ``f(wi, wo) |cos θo|`` like Mitsuba's ``BSDF::eval``
-in radiance mode.
+``dielectric`` (smooth), ``roughdielectric`` (Beckmann or GGX), ``plastic`` and
+``roughplastic`` (a diffuse base under a smooth or rough dielectric coating); ``twosided`` is
+a flag on its nested material. Parameter names and defaults are Mitsuba 3's. Device
+functions work in the local shading frame (z = normal), ``wi`` towards the previous vertex,
+``wo`` the queried/sampled direction, and return ``f(wi, wo) |cos θo|`` like Mitsuba's
+``BSDF::eval`` in radiance mode.
+
+A material has delta lobes only (smooth conductor and dielectric), smooth lobes only, or
+both (the smooth plastic: a delta specular lobe over its diffuse base). `eval_pdf` gives the
+smooth lobes' f·cos and density, the latter times the probability that `sample` picks them,
+as Mitsuba's ``eval``/``pdf`` do; `sample` returns a delta lobe's sample with ``delta`` set,
+its lobe probability as ``pdf`` and its throughput as ``weight``.
 """
 from dataclasses import dataclass, replace
 from typing import NamedTuple
@@ -17,9 +24,10 @@ import numpy as np
 from jaxppg.render import fresnel, microfacet, warp
 from jaxppg.vecmath import dot, once, take
 
-DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC = range(5)
+DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC, PLASTIC, ROUGHPLASTIC = range(7)
 KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "roughconductor": ROUGHCONDUCTOR,
-         "dielectric": DIELECTRIC, "roughdielectric": ROUGHDIELECTRIC}
+         "dielectric": DIELECTRIC, "roughdielectric": ROUGHDIELECTRIC, "plastic": PLASTIC,
+         "roughplastic": ROUGHPLASTIC}
 
 # Mitsuba 3's named indices of refraction (include/mitsuba/render/ior.h).
 IOR_TABLE = {
@@ -31,6 +39,7 @@ IOR_TABLE = {
     "sodium chloride": 1.544, "amber": 1.55, "pet": 1.5750, "diamond": 2.419,
 }
 
+_PLASTIC = {"diffuse_reflectance", "specular_reflectance", "int_ior", "ext_ior", "nonlinear"}
 _ALLOWED = {
     "diffuse": {"reflectance"},
     "conductor": {"material", "eta", "k", "specular_reflectance"},
@@ -39,6 +48,8 @@ _ALLOWED = {
     "dielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
     "roughdielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance",
                         "distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"},
+    "plastic": _PLASTIC,
+    "roughplastic": _PLASTIC | {"distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"},
     "twosided": set(),
 }
 
@@ -48,9 +59,13 @@ class Material:
     """One BSDF with Mitsuba 3's defaults resolved (host side, plain Python values).
 
     ``reflectance`` is the diffuse albedo or the ``specular_reflectance`` factor; ``eta`` the
-    relative IOR int/ext of a dielectric; ``cond_eta``/``cond_k`` the conductor's complex
-    IOR (Mitsuba's ``material="none"`` is eta = 0, k = 1, i.e. Fresnel = 1); ``alpha`` and
-    ``beckmann`` the microfacet roughness and distribution (Beckmann, else GGX) of rough kinds.
+    relative IOR int/ext of a dielectric or a plastic's coating; ``cond_eta``/``cond_k`` the
+    conductor's complex IOR (Mitsuba's ``material="none"`` is eta = 0, k = 1, i.e.
+    Fresnel = 1); ``alpha`` and ``beckmann`` the microfacet roughness and distribution
+    (Beckmann, else GGX) of rough kinds. Plastics also have their base's ``diffuse``
+    albedo (``diffuse_reflectance``), ``nonlinear``, the ``specular_weight`` that steers
+    lobe sampling, the coating's ``internal`` diffuse reflectance and, rough, its
+    ``transmittance_table`` t(μ_k) (`microfacet.interface_albedos`).
     """
     kind: str
     reflectance: tuple = (0.5, 0.5, 0.5)
@@ -61,6 +76,11 @@ class Material:
     cond_k: tuple = (1.0, 1.0, 1.0)
     beckmann: bool = False
     twosided: bool = False
+    diffuse: tuple = (0.0, 0.0, 0.0)
+    nonlinear: bool = False
+    specular_weight: float = 0.0
+    internal: float = 0.0
+    transmittance_table: tuple = ()
 
 
 def _rgb(type_name, name, value):
@@ -140,6 +160,35 @@ def _conductor_ior(type_name, props):
             _rgb(type_name, "k", props.get("k", 1.0)))
 
 
+def _plastic(type_name, props):
+    """A ``plastic`` or ``roughplastic``: a diffuse base under a dielectric coating.
+
+    Mitsuba 3's derived quantities: the specular sampling weight
+    w = mean(ρ_s) / (mean(ρ_d) + mean(ρ_s)) (1/2 where both are black), and the coating's
+    internal diffuse reflectance, `fresnel.diffuse_reflectance` (1/η) for the smooth coat,
+    `microfacet.interface_albedos` for the rough one, which also gives its transmittance.
+    """
+    if "nonlinear" in props and not isinstance(props["nonlinear"], bool):
+        raise ValueError(f"{type_name}: parameter 'nonlinear' must be a bool")
+    diffuse = _rgb(type_name, "diffuse_reflectance", props.get("diffuse_reflectance", 0.5))
+    spec_r = _rgb(type_name, "specular_reflectance", props.get("specular_reflectance", 1.0))
+    int_ior = _ior(type_name, "int_ior", props.get("int_ior", "polypropylene"))
+    eta = int_ior / _ior(type_name, "ext_ior", props.get("ext_ior", "air"))
+    d_mean, s_mean = float(np.mean(diffuse)), float(np.mean(spec_r))
+    weight = s_mean / (d_mean + s_mean) if d_mean + s_mean != 0.0 else 0.5
+    material = Material(type_name, reflectance=spec_r, eta=eta, diffuse=diffuse,
+                        nonlinear=props.get("nonlinear", False), specular_weight=weight,
+                        internal=fresnel.diffuse_reflectance(1.0 / eta))
+    if type_name == "plastic":
+        return material
+    if eta == 1.0:
+        raise ValueError(f"{type_name}: parameters 'int_ior' and 'ext_ior' must differ")
+    alpha, beckmann = _roughness(type_name, props)
+    table, internal = microfacet.interface_albedos(alpha, beckmann, eta)
+    return replace(material, alpha=alpha, beckmann=beckmann, internal=internal,
+                   transmittance_table=table)
+
+
 def make_material(type_name: str, props: dict, nested: list) -> Material:
     """A :class:`Material` from a Mitsuba 3 ``<bsdf type=...>`` with parsed ``props``.
 
@@ -148,7 +197,8 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
     isotropic, Beckmann (Mitsuba's default) or GGX; ``sample_visible`` is accepted but visible
     normals are always sampled (same image, less noise); named conductors ("Au", ...) are
     refused in favour of explicit rgb ``eta``/``k``; ``twosided`` takes one non-transmissive
-    BSDF and returns it with ``twosided=True``.
+    BSDF and returns it with ``twosided=True``. Textured parameters are refused by the scene
+    loader before they get here.
     """
     if type_name not in _ALLOWED:
         raise ValueError(f"unsupported BSDF type '{type_name}' "
@@ -172,6 +222,8 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
     if type_name == "diffuse":
         return Material("diffuse", reflectance=_rgb(type_name, "reflectance",
                                                     props.get("reflectance", 0.5)))
+    if type_name in ("plastic", "roughplastic"):
+        return _plastic(type_name, props)
     spec_r = _rgb(type_name, "specular_reflectance", props.get("specular_reflectance", 1.0))
     if type_name in ("conductor", "roughconductor"):
         eta, k = _conductor_ior(type_name, props)
@@ -191,16 +243,39 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
 
 
 class Materials(NamedTuple):
-    """The material table on the device, indexed by material id (RGB rows are ``[3, M]``)."""
+    """The material table on the device, indexed by material id (RGB rows are ``[3, M]``).
+
+    `gather` makes every field but ``coating`` per ray; ``coating`` stays the whole table,
+    read at ``index`` where a plastic needs it (so that the rows every ray gathers do not grow).
+    """
     kind: object          # int32 [M]
     twosided: object      # bool [M]
     alpha: object         # float32 [M], microfacet roughness (0 for smooth kinds)
     beckmann: object      # bool [M], Beckmann (else GGX) distribution
-    eta: object           # float32 [M], dielectric int_ior / ext_ior (1 otherwise)
+    eta: object           # float32 [M], int_ior / ext_ior of dielectrics and plastics (else 1)
     reflectance: object   # float32 [3, M], diffuse albedo or specular_reflectance
     transmittance: object  # float32 [3, M], specular_transmittance
     cond_eta: object      # float32 [3, M]
     cond_k: object        # float32 [3, M]
+    index: object         # int32 [M], the material id
+    coating: object       # float32 [M · COATING], per material `_coating_row`, row-major
+
+
+COATING = 4 + microfacet.ALBEDO_RES   # columns of a `_coating_row`
+
+
+def _coating_row(m: Material):
+    """A plastic's ``[w, ρ (rgb), t(μ_0) … t(μ_63)]``: the specular sampling weight w, the
+    diffuse term's tint ρ = ρ_d / (1 − R ρ_d) / η² (``nonlinear``; else ρ_d / (1 − R) / η²,
+    R the coating's internal reflectance) and the rough coating's transmittance table
+    (zeros for the smooth one); all zeros for other kinds."""
+    row = np.zeros(COATING)
+    if m.kind in ("plastic", "roughplastic"):
+        d = np.asarray(m.diffuse)
+        row[0] = m.specular_weight
+        row[1:4] = d / (1.0 - m.internal * (d if m.nonlinear else 1.0)) / (m.eta * m.eta)
+        row[4:4 + len(m.transmittance_table)] = m.transmittance_table
+    return row
 
 
 def pack_materials(materials) -> Materials:
@@ -218,7 +293,9 @@ def pack_materials(materials) -> Materials:
         beckmann=jnp.asarray(np.array([m.beckmann for m in materials], bool)),
         eta=jnp.asarray(np.array([m.eta for m in materials], np.float32)),
         reflectance=col("reflectance"), transmittance=col("transmittance"),
-        cond_eta=col("cond_eta"), cond_k=col("cond_k"))
+        cond_eta=col("cond_eta"), cond_k=col("cond_k"),
+        index=jnp.arange(len(materials), dtype=jnp.int32),
+        coating=jnp.asarray(np.concatenate([_coating_row(m) for m in materials]), jnp.float32))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -240,7 +317,8 @@ def gather(mats, mid) -> Materials:
     samples at the same points gathers once."""
     def rows(mats, mid):
         mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
-        return Materials(*(take(a, mid) for a in mats))
+        per_ray = {f: take(getattr(mats, f), mid) for f in Materials._fields[:-2]}
+        return Materials(**per_ray, index=mid, coating=mats.coating)
     return once(rows, mats, mid)
 
 
@@ -271,6 +349,8 @@ def eval_pdf(mats, mid, wi, wo):
     pdf = D_wi(m) |dm/dwo| · P(lobe), D_wi = G1(wi) |wi·m| D / |cos θi|,
     |dm/dwo| = 1 / (4 |wo·m|) or η² |wo·m| / (wi·m + η wo·m)², P(lobe) = F or 1 − F for the
     rough dielectric (1 for the conductor, whose F is the conductor Fresnel, per channel).
+    Plastics add their diffuse base (`_base_lobe`) to the rough plastic's dielectric
+    reflection, whose P(lobe) is P_spec; the smooth plastic's specular lobe is a delta.
     Delta lobes give 0 and 0; non-dielectrics are one-sided (0 unless cos θi, cos θo > 0).
     """
     return eval_pdf_at(gather(mats, mid), wi, wo)
@@ -289,6 +369,16 @@ def _if_all_diffuse(diffuse, general, g, *args):
     return jax.lax.cond(jnp.all(g.kind == DIFFUSE), diffuse, general, g, *args)
 
 
+def _if_plastic(fn, g, *args):
+    """``fn(g, *args)`` when some ray's material is a plastic (checked at run time), else
+    zeros of its shape: rays of other kinds do not read it, so a batch without plastics skips
+    its arithmetic. Being a conditional, it also computes its result once (`vecmath.once`)."""
+    shapes = jax.eval_shape(fn, g, *args)
+    zeros = lambda *_: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    plastic = (g.kind == PLASTIC) | (g.kind == ROUGHPLASTIC)
+    return jax.lax.cond(jnp.any(plastic), fn, zeros, g, *args)
+
+
 def _eval_diffuse(g, wi, wo):
     """:func:`eval_pdf_at` for diffuse materials only."""
     _, wi, wo = _front(g, wi, wo)
@@ -297,22 +387,69 @@ def _eval_diffuse(g, wi, wo):
     return value * g.reflectance, value
 
 
+def _coating_at(g, column):
+    """Entry ``column`` (an int or ``[N]`` ints) of the rays' `_coating_row`s."""
+    return g.coating[g.index * COATING + column]
+
+
+def _tinted(g, value):
+    """``[3, N]``: ``value`` ``[N]`` times the tint ρ of a plastic's base (0 for other kinds)."""
+    return jnp.stack([_coating_at(g, c) for c in (1, 2, 3)]) * value
+
+
+def _coating_transmittance(g, cos):
+    """T(cos θ), the share of light crossing a plastic's coating at a direction of cosine
+    ``cos`` > 0: 1 − F(cos θ, η) for the smooth coat; for the rough one its table t(μ_k),
+    interpolated as Mitsuba does, at k = min(⌊63 cos θ⌋, 62) and the fraction 63 cos θ − k."""
+    x = jnp.clip(cos, 0.0, 1.0) * (microfacet.ALBEDO_RES - 1)
+    k = jnp.minimum(x.astype(jnp.int32), microfacet.ALBEDO_RES - 2)
+    t0, t1 = _coating_at(g, 4 + k), _coating_at(g, 5 + k)
+    table = t0 + (t1 - t0) * (x - k)
+    return jnp.where(g.kind == ROUGHPLASTIC, table, 1.0 - fresnel.dielectric(cos, g.eta)[0])
+
+
+def _specular_probability(g, cos_i):
+    """``(P_spec, T_i)``: Mitsuba's probability that a plastic samples its specular lobe,
+    P_spec = (1 − T_i) w / ((1 − T_i) w + T_i (1 − w)), w the specular sampling weight and
+    T_i = `_coating_transmittance` (cos θi)."""
+    t_i = _coating_transmittance(g, cos_i)
+    w = _coating_at(g, 0)
+    spec = (1.0 - t_i) * w
+    total = spec + t_i * (1.0 - w)
+    return jnp.where(total > 0.0, spec / jnp.where(total > 0.0, total, 1.0), 0.0), t_i
+
+
+def _base_lobe(g, cos_i, cos_o):
+    """A plastic's diffuse base: ``(P_spec, value, pdf)`` with `_specular_probability` P_spec,
+
+    value  = T_i T_o cos θo / π, f cos of the base before its tint ρ (`_coating_row`, which
+             holds the internal scattering and the radiance scaling 1/η²),
+    pdf    = (1 − P_spec) cos θo / π, both 0 unless cos θi, cos θo > 0.
+    """
+    p_spec, t_i = _specular_probability(g, cos_i)
+    cos_pi = jnp.where((cos_i > 0.0) & (cos_o > 0.0), cos_o * warp.INV_PI, 0.0)
+    return p_spec, cos_pi * t_i * _coating_transmittance(g, cos_o), (1.0 - p_spec) * cos_pi
+
+
 def _eval_general(g, wi, wo):
     # the per-ray scalars once, before the per-channel products
-    value, density, reflect, dot_i = once(_eval_scalars, g, wi, wo)
+    value, density, reflect, dot_i, base = once(_eval_scalars, g, wi, wo)
     is_rc, is_rd = (g.kind == ROUGHCONDUCTOR), (g.kind == ROUGHDIELECTRIC)
     tint = jnp.where(is_rd & ~reflect, g.transmittance, g.reflectance)
     tint = tint * jnp.where(is_rc, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
-    return value * tint, density
+    return value * tint + _if_plastic(_tinted, g, base), density
 
 
 def _eval_scalars(g, wi, wo):
-    """The channel-independent part of :func:`eval_pdf`: ``(value, pdf, reflect, wi·m)``."""
+    """The channel-independent part of :func:`eval_pdf`: ``(value, pdf, reflect, wi·m, base)``,
+    ``base`` the plastics' diffuse value (`_base_lobe`)."""
     _, wi, wo = _front(g, wi, wo)
     cos_i, cos_o = wi[2], wo[2]
     is_diff, is_rc = (g.kind == DIFFUSE), (g.kind == ROUGHCONDUCTOR)
-    is_rd = g.kind == ROUGHDIELECTRIC
-    alpha = jnp.where(is_rc | is_rd, g.alpha, 1.0)
+    is_rd, is_rp = (g.kind == ROUGHDIELECTRIC), (g.kind == ROUGHPLASTIC)
+    is_plastic = is_rp | (g.kind == PLASTIC)
+    micro = is_rc | is_rd | is_rp
+    alpha = jnp.where(micro, g.alpha, 1.0)
     reflect = cos_i * cos_o > 0.0
     eta = jnp.where(reflect, 1.0, jnp.where(cos_i > 0.0, g.eta, 1.0 / g.eta))
     m = microfacet.unit(*(a + b * eta for a, b in zip(wi, wo)))
@@ -325,22 +462,24 @@ def _eval_scalars(g, wi, wo):
     abs_ci = jnp.maximum(jnp.abs(cos_i), 1e-30)
     denom2 = jnp.maximum(jnp.square(dot_i + eta * dot_o), 1e-30)
     abs_o = jnp.abs(dot_o)
+    p_spec, base, base_pdf = _if_plastic(_base_lobe, g, cos_i, cos_o)
 
-    lobe_p = jnp.where(is_rd, jnp.where(reflect, f_d, 1.0 - f_d), 1.0)
+    lobe_p = jnp.where(is_rd, jnp.where(reflect, f_d, 1.0 - f_d), jnp.where(is_rp, p_spec, 1.0))
     micro_f = jnp.where(reflect, dg / (4.0 * abs_ci),
                         (1.0 - f_d) * dg * jnp.abs(dot_i) * abs_o / (abs_ci * denom2))
-    micro_f = micro_f * jnp.where(is_rd & reflect, f_d, 1.0)
+    micro_f = micro_f * jnp.where((is_rd | is_rp) & reflect, f_d, 1.0)
     # D_wi(m) |dm/dwo|; for reflection |wi·m| / (4 |wo·m|) = 1/4 exactly (robust at grazing)
     jac = jnp.where(reflect, 0.25, jnp.abs(dot_i) * eta * eta * abs_o / denom2)
     micro_pdf = d * g1_i / abs_ci * jac * lobe_p
 
     front = (cos_i > 0.0) & (cos_o > 0.0)
     valid = jnp.where(is_rd, (cos_i != 0.0) & (dot_o * cos_o > 0.0),
-                      front & (is_diff | (is_rc & (dot_o > 0.0))))
+                      front & (is_diff | is_rp | (is_rc & (dot_o > 0.0))))
     cos_pi = cos_o * warp.INV_PI
     value = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_f), 0.0)
     density = jnp.where(valid, jnp.where(is_diff, cos_pi, micro_pdf), 0.0)
-    return value, density, reflect, dot_i
+    density = density + jnp.where(is_plastic, base_pdf, 0.0)
+    return value, density, reflect, dot_i, jnp.where(is_plastic, base, 0.0)
 
 
 def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
@@ -350,6 +489,10 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
     reflection or refraction about m; the rough dielectric reflects with probability F(wi·m).
     Smooth kinds use m = n. Weights: diffuse ρ; conductor F_c ρ_s G1(wo); dielectric
     ρ_s G1(wo) (reflection) or τ_s G1(wo) / η² (transmission), G1 = 1 for smooth kinds.
+    Plastics sample their specular lobe where u_lobe < P_spec (`_base_lobe`), else their base
+    (cosine hemisphere). The smooth plastic's specular sample is a delta, of probability
+    P_spec and weight ρ_s F(cos θi) / P_spec; its base sample has the base's density and
+    weight. The rough plastic's samples, of either lobe, have both lobes' density and f cos.
     """
     return sample_at(gather(mats, mid), wi, u_lobe, u_dir)
 
@@ -373,60 +516,92 @@ def _sample_diffuse(g, wi, u_lobe, u_dir):
 
 def _sample_general(g, wi, u_lobe, u_dir):
     # the per-ray scalars once, before the per-channel products
-    wo, g1_o, p, valid, sel_r, dot_i, eta_ti = once(_sample_scalars, g, wi, u_lobe, u_dir)
+    wo, w_lobe, w_base, p, valid, sel_r, dot_i, eta_ti, delta = once(
+        _sample_scalars, g, wi, u_lobe, u_dir)
     is_cond = (g.kind == ROUGHCONDUCTOR) | (g.kind == CONDUCTOR)
     tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
     tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
-    weight = tint * g1_o
-    return BSDFSample(wo, jnp.where(valid, weight, 0.0), p,
-                      (g.kind == CONDUCTOR) | (g.kind == DIELECTRIC))
+    weight = tint * w_lobe + _if_plastic(_tinted, g, w_base)
+    return BSDFSample(wo, jnp.where(valid, weight, 0.0), p, delta)
+
+
+def _sample_direction(g, wi, u_lobe, u_dir):
+    """The sampled ``(wo, m, wi·m, Fresnel, sel_r, base)`` for local ``wi`` (z mirrored by
+    `_front`): the microfacet normal m (n for smooth kinds; for the rough plastic's base
+    sample the half-vector of wi and wo, where its specular lobe's density is taken), the
+    `fresnel.dielectric` tuple at wi·m, whether wo is m's reflection, and whether it is a
+    plastic's base sample."""
+    kind = g.kind
+    is_rc, is_rd = (kind == ROUGHCONDUCTOR), (kind == ROUGHDIELECTRIC)
+    is_rp = kind == ROUGHPLASTIC
+    is_diel = is_rd | (kind == DIELECTRIC)
+    rough = is_rc | is_rd | is_rp
+    alpha = jnp.where(rough, g.alpha, 1.0)
+    base = (is_rp | (kind == PLASTIC)) & (u_lobe >= _if_plastic(_specular_probability, g, wi[2])[0])
+    wo_diffuse = warp.cosine_hemisphere(u_dir)
+
+    wi_up = tuple(c * _sign(wi[2]) for c in wi)
+    m = microfacet.sample_visible(wi_up, alpha, u_dir, g.beckmann)
+    m = (jnp.where(rough, m[0], 0.0), jnp.where(rough, m[1], 0.0), jnp.where(rough, m[2], 1.0))
+    half = microfacet.unit(*(a + b for a, b in zip(wi, wo_diffuse)))
+    m = tuple(jnp.where(is_rp & base, h, c) for h, c in zip(half, m))
+    dot_i = dot(wi, m)
+    fres = fresnel.dielectric(dot_i, g.eta)
+    f_d, cos_t, _, eta_ti = fres
+    sel_r = ~is_diel | (u_lobe <= f_d)
+    wo = tuple(jnp.where((kind == DIFFUSE) | base, cd,
+                         jnp.where(sel_r, 2.0 * dot_i * mc - ic,
+                                   mc * (dot_i * eta_ti + cos_t) - ic * eta_ti))
+               for cd, mc, ic in zip(wo_diffuse, m, wi))
+    return wo, m, dot_i, fres, sel_r, base
 
 
 def _sample_scalars(g, wi, u_lobe, u_dir):
-    """The channel-independent part of :func:`sample`: ``(wo [3, N], G1(wo), pdf, valid,
-    reflected, wi·m, 1/η)`` (pdf 0 where invalid)."""
+    """The channel-independent part of :func:`sample`: ``(wo [3, N], w_lobe, w_base, pdf,
+    valid, reflected, wi·m, 1/η, delta)``, the weight being w_lobe times the lobe's tint plus
+    w_base times a plastic's base tint (pdf 0 where invalid)."""
     s, wi = _front(g, wi)
-    cos_i = wi[2]
+    wo, m, dot_i, (f_d, _, eta_it, eta_ti), sel_r, base = _sample_direction(g, wi, u_lobe, u_dir)
+    cos_i, cos_o = wi[2], wo[2]
     kind = g.kind
     is_diff, is_rc, is_rd = (kind == DIFFUSE), (kind == ROUGHCONDUCTOR), (kind == ROUGHDIELECTRIC)
+    is_rp = kind == ROUGHPLASTIC
+    is_plastic = is_rp | (kind == PLASTIC)
     is_cond = is_rc | (kind == CONDUCTOR)
     is_diel = is_rd | (kind == DIELECTRIC)
-    rough = is_rc | is_rd
+    rough = is_rc | is_rd | is_rp
     alpha = jnp.where(rough, g.alpha, 1.0)
-
-    wi_up = tuple(c * _sign(cos_i) for c in wi)
-    m = microfacet.sample_visible(wi_up, alpha, u_dir, g.beckmann)
-    m = (jnp.where(rough, m[0], 0.0), jnp.where(rough, m[1], 0.0), jnp.where(rough, m[2], 1.0))
-    dot_i = dot(wi, m)
-    f_d, cos_t, eta_it, eta_ti = fresnel.dielectric(dot_i, g.eta)
-    sel_r = ~is_diel | (u_lobe <= f_d)
-    wo_diffuse = warp.cosine_hemisphere(u_dir)
-    wo = tuple(jnp.where(is_diff, cd, jnp.where(sel_r, 2.0 * dot_i * mc - ic,
-                                                mc * (dot_i * eta_ti + cos_t) - ic * eta_ti))
-               for cd, mc, ic in zip(wo_diffuse, m, wi))
-    cos_o, dot_o = wo[2], dot(wo, m)
-
+    dot_o = dot(wo, m)
     g1_o = jnp.where(rough, microfacet.smith_g1(wo, m, alpha, g.beckmann), 1.0)
+    p_spec, f_base, p_base = _if_plastic(_base_lobe, g, cos_i, cos_o)
 
-    lobe_p = jnp.where(is_diel, jnp.where(sel_r, f_d, 1.0 - f_d), 1.0)
+    lobe_p = jnp.where(is_diel, jnp.where(sel_r, f_d, 1.0 - f_d),
+                       jnp.where(is_plastic, p_spec, 1.0))
     # |dm/dwo| (wo is built from m here, so wo·m is as accurate as wi·m)
     jac = jnp.where(sel_r, 1.0 / jnp.maximum(4.0 * jnp.abs(dot_o), 1e-30),
                     eta_it * eta_it * jnp.abs(dot_o)
                     / jnp.maximum(jnp.square(dot_i + eta_it * dot_o), 1e-30))
-    p = jnp.where(rough, microfacet.visible_pdf(wi_up, m, alpha, g.beckmann) * jac * lobe_p, lobe_p)
+    wi_up = tuple(c * _sign(cos_i) for c in wi)
+    q = jnp.where(rough, microfacet.visible_pdf(wi_up, m, alpha, g.beckmann) * jac, 1.0)
+    p = jnp.where(is_rp, q * lobe_p + p_base, jnp.where(base, p_base, q * lobe_p))
     p = jnp.where(is_diff, cos_o * warp.INV_PI, p)
+    safe_p = jnp.where(p > 0.0, p, 1.0)
+    w_lobe = jnp.where(is_plastic, jnp.where(base & ~is_rp, 0.0, f_d * g1_o * q / safe_p), g1_o)
+    w_base = jnp.where(base | is_rp, f_base / safe_p, 0.0)
 
     # a smooth dielectric at cos θi = 0 reflects (F = 1) tangentially, as Mitsuba 3's does; the
     # rough one has no visible normal to sample there
     valid = jnp.where(is_rd, cos_i != 0.0,
                       is_diel | (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
-    valid = valid & (p > 0.0) & (g1_o > 0.0)
-    return (jnp.stack([wo[0], wo[1], wo[2] * s]), g1_o, jnp.where(valid, p, 0.0), valid, sel_r,
-            dot_i, eta_ti)
+    valid = valid & (p > 0.0) & ((g1_o > 0.0) | is_plastic)
+    delta = (kind == CONDUCTOR) | (kind == DIELECTRIC) | ((kind == PLASTIC) & ~base)
+    return (jnp.stack([wo[0], wo[1], wo[2] * s]), w_lobe, w_base, jnp.where(valid, p, 0.0), valid,
+            sel_r, dot_i, eta_ti, delta)
 
 
 def is_smooth(g):
-    """``bool [N]``: the `gather`-ed material has a non-delta lobe (diffuse or microfacet), so
-    guiding applies."""
+    """``bool [N]``: the `gather`-ed material has a non-delta lobe (diffuse, microfacet or a
+    plastic's base), so guiding applies."""
     kind = g.kind
-    return (kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)
+    return ((kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)
+            | (kind == PLASTIC) | (kind == ROUGHPLASTIC))

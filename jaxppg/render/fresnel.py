@@ -49,3 +49,19 @@ def conductor(cos_theta_i, eta, k):
     t4 = t2 * s2
     r_p = r_s * (t3 - t4) / jnp.maximum(t3 + t4, 1e-30)
     return 0.5 * (r_s + r_p)
+
+
+def diffuse_reflectance(eta):
+    """Mitsuba 3's fit of the diffuse Fresnel reflectance, the cosine-weighted hemispherical
+    average F_dr = ∫ F(cos θ, η) 2 cos θ dcos θ of a dielectric interface with relative IOR
+    ``eta`` (a host-side float), as two polynomial fits in η and 1/η:
+
+    η < 1   F_dr ≈ 0.6681 + 0.7099 η − 1.4399 η² + 0.0636 / η         (Egan and Hilgeman 1973),
+    η ≥ 1   F_dr ≈ 0.919317 − 3.4793/η + 6.75335/η² − 7.80989/η³ + 4.98554/η⁴ − 1.36881/η⁵
+                                                                       (d'Eon and Irving 2011).
+    """
+    eta = float(eta)
+    if eta < 1.0:
+        return 0.6681 + eta * (0.7099 - 1.4399 * eta) + 0.0636 / eta
+    coefficients = (0.919317, -3.4793, 6.75335, -7.80989, 4.98554, -1.36881)
+    return sum(c * eta ** -k for k, c in enumerate(coefficients))

@@ -7,10 +7,18 @@ consumers (measured: visible-normal sampling alone 2x slower). ``alpha`` is ``[N
 ``beckmann`` is ``bool [N]``, the material's distribution (GGX where false), and selects
 between the two only where their formulas differ. Every function is finite for any input,
 including grazing directions.
+
+`interface_albedos` is host-side: Mitsuba 3's precomputed albedos of a rough dielectric
+interface, which its ``roughplastic`` reads.
 """
+from functools import lru_cache, partial
+
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.special import erf, erfinv
 
+from jaxppg.render import fresnel
 from jaxppg.vecmath import dot, sincos_2pi
 
 INV_SQRT_PI = 0.5641895835477563
@@ -110,3 +118,80 @@ def visible_pdf(wi, m, alpha, beckmann):
     """D_wi(m) = G1(wi, m) max(wi·m, 0) D(m) / wi_z, the density of :func:`sample_visible`."""
     return (smith_g1(wi, m, alpha, beckmann) * jnp.maximum(dot(wi, m), 0.0)
             * d(m, alpha, beckmann) / jnp.maximum(wi[2], 1e-30))
+
+
+def _ggx_visible_disk_11(s, u):
+    """An α = 1 GGX visible normal for the unit direction ``s`` by Heitz's disk warp
+    ("Sampling the GGX Distribution of Visible Normals", 2018) as Mitsuba 3 maps ``u``: a
+    concentric (Shirley–Chiu) disk point (x, y), y ← (1 − h) √(1 − x²) + h y with
+    h = (1 + cos θ)/2, lifted to the hemisphere about s (z = √(1 − x² − y²)) along the axes
+    (0, −1, 0), (−cos θ, 0, sin θ), s of s's azimuthal frame, then turned by that azimuth."""
+    sin_t = jnp.sqrt(s[0] * s[0] + s[1] * s[1])
+    cos_phi = jnp.where(sin_t > 0.0, s[0] / jnp.where(sin_t > 0.0, sin_t, 1.0), 1.0)
+    sin_phi = jnp.where(sin_t > 0.0, s[1] / jnp.where(sin_t > 0.0, sin_t, 1.0), 0.0)
+    cos_t = s[2]
+    a, b = 2.0 * u[0] - 1.0, 2.0 * u[1] - 1.0
+    first = jnp.abs(a) >= jnp.abs(b)
+    r = jnp.where(first, a, b)
+    ratio = jnp.where(first, b, a) / jnp.where(r != 0.0, r, 1.0)
+    phi = jnp.where(first, 0.25 * jnp.pi * ratio, 0.5 * jnp.pi - 0.25 * jnp.pi * ratio)
+    x, y = r * jnp.cos(phi), r * jnp.sin(phi)
+    h = 0.5 * (1.0 + cos_t)
+    y = (1.0 - h) * jnp.sqrt(jnp.maximum(1.0 - x * x, 0.0)) + h * y
+    z = jnp.sqrt(jnp.maximum(1.0 - x * x - y * y, 0.0))
+    nx, ny, nz = sin_t * z - cos_t * y, -x, cos_t * z + sin_t * y
+    return cos_phi * nx - sin_phi * ny, sin_phi * nx + cos_phi * ny, nz
+
+
+ALBEDO_RES = 64   # entries of the transmittance table of `interface_albedos`
+
+
+@partial(jax.jit, static_argnames=("beckmann", "res", "reflect"))
+def _interface_albedo(mu, alpha, eta, beckmann, res, reflect):
+    """Σ over Gauss–Legendre nodes u (res² of them, on [0, 1]²) of G1(wo, m) F or (1 − F),
+    m drawn by Mitsuba 3's mapping of u (`_ggx_visible_disk_11`, `_beckmann_visible_11`)
+    for wi = (√(1 − μ²), 0, μ), wo its reflection (kept above) or refraction (kept below)."""
+    x, w = np.polynomial.legendre.leggauss(res)
+    u = np.stack(np.meshgrid(0.5 * x + 0.5, 0.5 * x + 0.5)).reshape(2, 1, -1).astype(np.float32)
+    weight = (0.25 * np.outer(w, w)).reshape(-1).astype(np.float32)
+    shape = (mu.shape[0], weight.size)
+    wi = tuple(jnp.broadcast_to(c[:, None], shape)
+               for c in (jnp.sqrt(1.0 - mu * mu), jnp.zeros_like(mu), mu))
+    s = unit(alpha * wi[0], alpha * wi[1], wi[2])
+    m = (_beckmann_visible_11 if beckmann else _ggx_visible_disk_11)(s, u)
+    m = unit(alpha * m[0], alpha * m[1], m[2])
+    dot_i = dot(wi, m)
+    f, cos_t, _, eta_ti = fresnel.dielectric(dot_i, eta)
+    if reflect:
+        wo = tuple(2.0 * dot_i * mc - ic for mc, ic in zip(m, wi))
+        value = jnp.where(wo[2] > 0.0, f, 0.0)
+    else:
+        wo = tuple(mc * (dot_i * eta_ti + cos_t) - ic * eta_ti for mc, ic in zip(m, wi))
+        value = jnp.where(wo[2] < 0.0, 1.0 - f, 0.0)
+    g1 = smith_g1(wo, m, jnp.full(shape, alpha), jnp.full(shape, beckmann))
+    return jnp.sum(value * g1 * weight, axis=-1)
+
+
+@lru_cache(maxsize=256)
+def interface_albedos(alpha, beckmann, eta):
+    """Mitsuba 3's precomputed albedos of a rough dielectric interface (relative IOR ``eta``
+    = n_int / n_ext, isotropic ``alpha``), host-side floats:
+
+    t(μ) = ∫ D_wi(m) (1 − F(wi·m, η)) G1(wo, m) dm, the transmittance into the interior of
+           wi at cos θ = μ (wo its refraction), tabulated at μ_k = max(k / 63, 10⁻⁶),
+           k = 0 … 63;
+    R    = 2 Σ_k μ_k r(μ_k) / 64, the interior's diffuse reflectance, r(μ) the same
+           integral for reflection (F instead of 1 − F) of the interior's relative IOR 1/η.
+
+    Both integrals are Mitsuba's quadrature over its sampling space ([0, 1]², res² Gauss–
+    Legendre nodes, res = 32 where the IOR ratio exceeds 1, else 128) in float32, with its
+    own mapping of the samples, so that the numbers are Mitsuba's. Returns ``(t, R)``.
+    """
+    mu = jnp.asarray(np.maximum(np.linspace(0.0, 1.0, ALBEDO_RES), 1e-6), jnp.float32)
+
+    def albedo(e, reflect):
+        return _interface_albedo(mu, jnp.float32(alpha), jnp.float32(e), beckmann=bool(beckmann),
+                                 res=32 if e > 1.0 else 128, reflect=reflect)
+    t = np.asarray(albedo(eta, False), np.float64)
+    r = np.asarray(albedo(1.0 / eta, True), np.float64)
+    return tuple(float(v) for v in t), float(2.0 * np.mean(r * np.asarray(mu)))
