@@ -402,7 +402,7 @@ def check_against_brute(tris, rng, n, **options):
     return np.mean(p0 >= 0)
 
 
-@pytest.mark.parametrize("name", default_run(QUERY_SCENES, ("identical", "clustered", "mesh")))
+@pytest.mark.parametrize("name", default_run(QUERY_SCENES, ("identical", "mesh")))
 def test_queries_match_brute_force(name):
     rng = np.random.default_rng(7)
     tris = scene(name, rng)

@@ -48,7 +48,7 @@ def compare(p0, p1, p2, o, d, tmax, tie_share=TIE_SHARE):
     return a, same
 
 
-@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("seed", [0, 1] + [pytest.param(k, marks=pytest.mark.slow) for k in range(2, 6)])
 def test_random_scenes_same_hits(seed, tmp_path):
     """The random scenes of the differential tests: rays from all over their bounds."""
     path = random_scene(seed).write(tmp_path)

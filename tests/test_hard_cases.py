@@ -373,6 +373,14 @@ GRAZING_COSINES = (1.0, 0.5, 1e-3, 1e-7, 0.0, -1e-7, -1e-3, -0.5, -1.0)
 AZIMUTHS = (0.3, 0.3 + np.pi, 2.0)      # the second is the first's mirror azimuth
 HARD_SPECS = ALL_SPECS + [("twosided_roughconductor_1e-4", "twosided", {},
                            ("roughconductor", {**GGX, "alpha": 1e-4}))]
+# the default run takes one parameter set per kind and distribution of the later BSDFs; the
+# others run with -m slow
+_SLOW_HARD = {"roughconductor_beckmann_0.01", "roughconductor_beckmann_0.05",
+              "roughconductor_beckmann_0.8", "roughdielectric_beckmann_0.02",
+              "roughdielectric_beckmann_0.8", "plastic_rgb_nonlinear", "plastic_inverted",
+              "roughplastic_0.05", "roughplastic_0.8", "roughplastic_beckmann_inverted"}
+HARD_PARAMS = [pytest.param(s, id=s[0], marks=pytest.mark.slow) if s[0] in _SLOW_HARD
+               else pytest.param(s, id=s[0]) for s in HARD_SPECS]
 
 
 def direction(cos, phi):
@@ -444,7 +452,7 @@ def ours_eval_pdf(mats, wi, wo):
         mats, jnp.zeros(wi.shape[1], jnp.int32), jnp.asarray(wi), jnp.asarray(wo)))
 
 
-@pytest.mark.parametrize("spec", HARD_SPECS, ids=[s[0] for s in HARD_SPECS])
+@pytest.mark.parametrize("spec", HARD_PARAMS)
 def test_grazing_and_near_specular_eval_pdf_match_mitsuba(spec):
     """f cos and pdf for directions at cos θ = ±1, ±0.5, ±10⁻³, ±10⁻⁷ and exactly 0 (every
     pair), and at Mitsuba's own sampled directions from each (for α = 10⁻⁴: the specular
@@ -471,12 +479,12 @@ def test_grazing_and_near_specular_eval_pdf_match_mitsuba(spec):
         assert not np.any(f_ref) and not np.any(p_ref)
 
 
-@pytest.mark.parametrize("spec", HARD_SPECS, ids=[s[0] for s in HARD_SPECS])
+@pytest.mark.parametrize("spec", HARD_PARAMS)
 def test_sampling_at_grazing_angles(spec):
     """From wi at grazing and exactly tangent cosines: every output finite, weights ≥ 0;
     a delta lobe draws what Mitsuba 3 draws with the same uniforms (direction, weight and
     probability: at cos θ = 0 a smooth dielectric reflects tangentially, F = 1); a smooth
-    one reports the pdf and the weight f cos / pdf that `eval_pdf` gives at its direction
+    draw reports the pdf and the weight f cos / pdf that `eval_pdf` gives at its direction
     (within what float32 settles, `half_vector_resolution`)."""
     per = 64
     wi = np.repeat(GRAZING, per, axis=1)
@@ -498,8 +506,11 @@ def test_sampling_at_grazing_angles(spec):
         np.testing.assert_allclose(weight, w_ref, rtol=2e-5, atol=1e-7)
         np.testing.assert_allclose(pdf[valid], np.array([r[0].pdf for r in ref])[valid], rtol=2e-5)
         return
-    ok = pdf > 0
-    assert np.all(weight[:, ~ok] == 0) and ok.mean() > 0.3
+    # a smooth plastic's specular draws are delta samples (checked against Mitsuba in
+    # tests/test_bsdf.py); the rest must match `eval_pdf`
+    smooth = ~np.asarray(s.delta)
+    ok = (pdf > 0) & smooth
+    assert np.all(weight[:, ~ok & smooth] == 0) and ok.sum() > 0.3 * smooth.sum() > 0
     wo32 = np.asarray(s.wo)
     resolution = half_vector_resolution(spec, wi, wo32)
     keep = ok & (resolution < 0.25)
