@@ -398,6 +398,28 @@ def degenerate(p0, p1, p2):
     return ~finite | ~area
 
 
+def usable_triangles(p0, p1, p2):
+    """``(p0, p1, p2, good, bad)``: the triangles as float32 ``[T, 3]`` and the indices of the
+    non-degenerate ones (which an accelerator holds) and the degenerate ones (`degenerate`).
+    Raises ``ValueError`` beyond 2^24 - 1 usable triangles (float32 hit records)."""
+    p0, p1, p2 = (np.asarray(p, np.float32).reshape(-1, 3) for p in (p0, p1, p2))
+    bad = degenerate(p0, p1, p2)
+    good = np.flatnonzero(~bad)
+    if len(good) >= 2 ** 24:
+        raise ValueError(f"{len(good)} triangles: at most 2^24 - 1 are supported "
+                         "(float32 hit records)")
+    return p0, p1, p2, good, np.flatnonzero(bad)
+
+
+def affine_table(p0, p1, p2, index):
+    """`triangle.affine_rows` of triangles ``index`` in that order, ``float32 [len(index), 16]``."""
+    tris = np.empty((len(index), triangle.ROWS), np.float32)
+    for i in range(0, len(index), _AFFINE_BLOCK):        # float64 temporaries stay in cache
+        k = index[i:i + _AFFINE_BLOCK]
+        tris[i:i + len(k)] = triangle.affine_rows(p0[k], p1[k], p2[k])
+    return tris
+
+
 def build_bvh(p0, p1, p2, method=None, unroll=8, leaf_size=4, layouts=1, packet=8,
               slot_div=16, refill=12):
     """Build the :class:`~jaxppg.accel.traverse.Accel` of triangles ``p0, p1, p2 [T, 3]``.
@@ -407,25 +429,18 @@ def build_bvh(p0, p1, p2, method=None, unroll=8, leaf_size=4, layouts=1, packet=
     ``order[k]``. Degenerate triangles (see :func:`degenerate`) are placed last in ``order``
     and left out of the accelerator, so they never hit; ``T = 0`` gives an empty scene.
     """
-    p0, p1, p2 = (np.asarray(p, np.float32).reshape(-1, 3) for p in (p0, p1, p2))
-    bad = degenerate(p0, p1, p2)
-    good = np.flatnonzero(~bad)
+    p0, p1, p2, good, bad = usable_triangles(p0, p1, p2)
     n = len(good)
     if method is None:
         method = "brute" if n <= BRUTE_MAX_TRIS else "bvh"
-    if n >= 2 ** 24:
-        raise ValueError(f"{n} triangles: at most 2^24 - 1 are supported (float32 hit records)")
     if method not in ("brute", "bvh"):
         raise ValueError(f"unknown accelerator method {method!r} (use 'brute' or 'bvh')")
     tree = None
     if method == "bvh" and n:
         tree = build_tree(p0[good], p1[good], p2[good], leaf_size, layouts)
     local = np.arange(n) if tree is None else tree.order
-    order = np.concatenate([good[local], np.flatnonzero(bad)]).astype(np.int64)
-    tris = np.empty((n, triangle.ROWS), np.float32)
-    for i in range(0, n, _AFFINE_BLOCK):                 # float64 temporaries stay in cache
-        k = good[local[i:i + _AFFINE_BLOCK]]
-        tris[i:i + len(k)] = triangle.affine_rows(p0[k], p1[k], p2[k])
+    order = np.concatenate([good[local], bad]).astype(np.int64)
+    tris = affine_table(p0, p1, p2, good[local])
     rows = np.zeros((0, triangle.ROWS), np.float32) if tree is None else node_rows(tree, tris)
     # max |coordinate| over the kept vertices: the root box holds their extremes
     box = ([tree.lo[0, 0], tree.hi[0, 0]] if tree is not None

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import embree, triangle
-from .build import BRUTE_MAX_TRIS, build_bvh, degenerate
+from .build import BRUTE_MAX_TRIS, affine_table, build_bvh, usable_triangles
 from .traverse import Accel
 
 ACCELERATORS = ("auto", "embree", "bvh")
@@ -47,16 +47,11 @@ def build_accel(p0, p1, p2, kind="auto"):
 
 def build_embree(p0, p1, p2):
     """The Embree ``(accel, order)``: triangles in input order, degenerate ones left out."""
-    p0, p1, p2 = (np.asarray(p, np.float32).reshape(-1, 3) for p in (p0, p1, p2))
-    bad = degenerate(p0, p1, p2)
-    good = np.flatnonzero(~bad)
-    if len(good) >= 2 ** 24:
-        raise ValueError(f"{len(good)} triangles: at most 2^24 - 1 are supported")
-    order = np.concatenate([good, np.flatnonzero(bad)]).astype(np.int64)
+    p0, p1, p2, good, bad = usable_triangles(p0, p1, p2)
+    order = np.concatenate([good, bad]).astype(np.int64)
     corners = np.stack([p0[good], p1[good], p2[good]], axis=1)       # [T, 3, 3]
     host = embree.Geometry(corners) if len(good) else None
-    tris = (triangle.affine_rows(*np.moveaxis(corners, 1, 0)) if len(good)
-            else np.zeros((0, triangle.ROWS), np.float32))
+    tris = affine_table(p0, p1, p2, good)
     scale = float(np.abs(corners).max()) if len(good) else 0.0
     accel = Accel(jnp.asarray(tris), jnp.zeros((0, triangle.ROWS), jnp.float32),
                   jnp.asarray(scale, jnp.float32), "embree", 1, 1, 1, 1, 1,
