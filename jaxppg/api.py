@@ -8,7 +8,7 @@ from pathlib import Path
 from .accel import resolve as resolve_accelerator
 from .errors import JaxppgError
 from .guiding import parameters
-from .guiding.integrator import render_ppg
+from .guiding.integrator import KICKSTART_SPP, render_ppg
 from .render.driver import NEE_MODES, render_path
 from .render.scene import Scene, build_scene
 from .scene import load_description
@@ -91,12 +91,14 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
         if preset or params:
             names = ", ".join(list(params or {}) + (["preset"] if preset else []))
             raise JaxppgError(f"{names}: guided-integrator settings need integrator ppg")
+        _warn_unreached_lights(scene, nee or "always")
         image, stats, _ = render_path(scene, spp=spp, seconds=seconds, nee=nee or "always",
                                       seed=seed, progress=progress, stop=stop)
         return image, _warn_rejected(stats)
     xml = scene.description.integrator.params if scene.description.integrator.type == "guided_path" else {}
     settings = parameters.resolve(preset, xml, params)
     nee = nee or str(xml.get("nee", "never"))
+    _warn_unreached_lights(scene, nee)
     if spp is None and seconds is None and "budget" in xml:      # the reference's own budget
         kind = str(xml.get("budgetType", "spp"))
         if kind not in ("spp", "seconds"):
@@ -105,6 +107,20 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
     result = render_ppg(scene, settings, spp=spp, seconds=seconds, nee=nee, seed=seed,
                         progress=progress, stop=stop)
     return result.image, _warn_rejected(result.stats)
+
+
+def _warn_unreached_lights(scene, nee):
+    """Warn when the scene's point, spot and directional lights, which only next-event
+    estimation reaches (no sampled direction hits a delta light), light nothing (``never``)
+    or only the first passes (``kickstart``), as in Mitsuba 3 without emitter sampling."""
+    lights = scene.description.delta_lights
+    if not lights or nee not in ("never", "kickstart"):
+        return
+    kinds = ", ".join(sorted({light.kind for light in lights}))
+    lit = "light nothing" if nee == "never" else f"light only the first {KICKSTART_SPP} spp"
+    warnings.warn(f"the scene's {len(lights)} delta light(s) ({kinds}) are reached only by "
+                  f"next-event estimation: with nee={nee!r} they {lit} (use nee='always')",
+                  UserWarning, stacklevel=3)
 
 
 def _warn_rejected(stats):

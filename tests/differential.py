@@ -63,7 +63,6 @@ def check_rays(path, rays=RAYS, seed=0):
     relative. With one area light and no environment, NEE's density at the hit (jaxppg's
     ``hit_emitter_pdf``, Mitsuba's ``pdf_emitter_direction``) to 1e-3 relative.
     """
-    from jaxppg import accel
     from jaxppg.render import geometry, lights
 
     mi = _mitsuba()
@@ -71,12 +70,11 @@ def check_rays(path, rays=RAYS, seed=0):
     scene = jaxppg.load_scene(path)
     rng = np.random.default_rng(seed)
     o, d = _random_rays(scene, rng, rays)
-    hit = accel.intersect(scene.arrays.accel, jnp.asarray(o.T), jnp.asarray(d.T),
-                          jnp.full((rays,), jnp.inf, jnp.float32))
-    surface = geometry.surface_at(scene.arrays.tris, hit)
-    emitted = np.asarray(lights.hit_emission(scene.arrays.lights, scene.arrays.tris, surface,
-                                             jnp.asarray(d.T))).T
-    pdf = np.asarray(lights.hit_emitter_pdf(scene.arrays.lights, surface, jnp.asarray(d.T), hit.t))
+    arrays, o_t, d_t = scene.arrays, jnp.asarray(o.T), jnp.asarray(d.T)
+    hit = geometry.closest_hit(arrays, o_t, d_t, jnp.full((rays,), jnp.inf, jnp.float32))
+    surface = geometry.surface(arrays, hit, o_t, d_t)
+    emitted = np.asarray(lights.hit_emission(arrays.lights, arrays.tris, surface, d_t)).T
+    pdf = np.asarray(lights.hit_emitter_pdf(arrays.lights, surface, d_t, hit.t, arrays.analytic))
     t, p = np.asarray(hit.t), np.asarray(surface.p).T
     ng, ns, valid = np.asarray(surface.ng).T, np.asarray(surface.ns).T, np.asarray(surface.valid)
     emitters = [e for e in ms.emitters()]

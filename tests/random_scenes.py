@@ -9,9 +9,14 @@ jaxppg supports:
 - one to four objects (``cube``, ``rectangle``, ``obj`` and ``ply`` meshes made with trimesh,
   with vertex normals or ``face_normals``), each under a random chain of ``translate``,
   ``rotate`` about an arbitrary axis, non-uniform and mirroring ``scale``, ``matrix`` and
-  ``lookat``, sometimes ``flip_normals``;
+  ``lookat``, sometimes ``flip_normals``; and, drawn from a second random stream (on which
+  the rest of a seed's scene does not depend), zero to two analytic ``sphere``\ s
+  (sometimes mirrored) and ``disk``\ s;
+- ``checkerboard`` and ``bitmap`` textures (random PNGs, every wrap mode, both filters) on
+  some diffuse reflectances (second stream);
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``
-  (GGX, various IORs) and ``twosided`` at random;
+  (GGX, various IORs), ``twosided`` and, more rarely, Mitsuba's named conductors
+  (``material``) and ``thindielectric`` at random;
 - one to three area lights on rectangles, cubes and faceted meshes facing any way (mirrored
   and flipped rectangles; cubes and meshes neither mirrored nor flipped: a closed light that
   faces inwards lights only its inside, where only NEE's shadow-ray epsilon lets a little
@@ -20,14 +25,17 @@ jaxppg supports:
   normal and is biased against BSDF sampling, by an amount its choice of emitter weights
   (README, "Scene support"), so neither jaxppg without NEE nor, with several emitters,
   jaxppg's NEE (which chooses by power) can agree with it there; `tests/test_lights.py` and
-  the regression scene ``random-room-2`` (a smooth light) cover those lights;
+  the regression scene ``random-room-2`` (a smooth light) cover those lights; sometimes an
+  analytic sphere or disk light (second stream);
 - a camera anywhere (inside a closed room), ``max_depth`` 1–8 or −1, ``rr_depth``,
-  ``hide_emitters``.
+  ``hide_emitters``; a pixel filter ``box``, ``tent`` or ``gaussian`` (sometimes as
+  Mitsuba's default, without ``<rfilter>``), from a stream of its own.
 
-Left out where jaxppg knowingly differs from Mitsuba 3: pixel filters other than ``box``
-(jaxppg has only the box), rotation axes that are not unit length (Mitsuba 3 turns normals by
-such a rotation as if it were orthogonal; jaxppg warns and uses the true inverse transpose),
-and what the loader refuses (textures, anisotropic roughness, …).
+Left out where jaxppg knowingly differs from Mitsuba 3: the pixel filters with negative lobes
+(``lanczos``, ``mitchell``, ``catmullrom``: jaxppg uses the box), rotation axes that are not
+unit length (Mitsuba 3 turns normals by such a rotation as if it were orthogonal; jaxppg warns
+and uses the true inverse transpose), and what the loader refuses (textures on other
+parameters, anisotropic roughness, …).
 """
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +43,12 @@ from pathlib import Path
 import numpy as np
 
 ROOM_KINDS = ("closed", "open", "none")
-BSDF_KINDS = ("diffuse", "conductor", "roughconductor", "dielectric", "roughdielectric", "twosided")
+# the two rarer kinds last, with part of twosided's probability: a seed that draws neither
+# draws what it would without them
+BSDF_KINDS = ("diffuse", "conductor", "roughconductor", "dielectric", "roughdielectric", "twosided",
+              "named_conductor", "thindielectric")
+BSDF_P = (0.35, 0.1, 0.15, 0.1, 0.15, 0.09, 0.03, 0.03)
+NAMED_CONDUCTORS = ("Au", "Ag", "Al", "Cu", "Cr", "W", "TiN", "none")
 OBJECT_KINDS = ("cube", "rectangle", "obj", "ply")
 
 
@@ -103,8 +116,21 @@ def _transform_ops(rng, size, centre, mirror=True):
     return '<transform name="to_world">' + "".join(ops) + "</transform>"
 
 
+def _analytic(rng, size, centre):
+    """``(kind, to_world)`` of a sphere (uniform scale, sometimes mirrored, which turns its
+    normals inwards) or a disk (any transform) of about ``size`` at ``centre``."""
+    if rng.random() < 0.5:
+        return "disk", _transform_ops(rng, size, centre)
+    axis = _unit(rng)
+    mirror = '<scale x="-1" y="1" z="1"/>' if rng.random() < 0.15 else ""
+    return "sphere", (f'<transform name="to_world">{mirror}<scale value="{size:.4f}"/>'
+                      f'<rotate x="{axis[0]:.7f}" y="{axis[1]:.7f}" z="{axis[2]:.7f}" '
+                      f'angle="{rng.uniform(-180, 180):.2f}"/>'
+                      f'<translate x="{centre[0]:.4f}" y="{centre[1]:.4f}" z="{centre[2]:.4f}"/></transform>')
+
+
 def _bsdf(rng, kind=None):
-    kind = kind or rng.choice(BSDF_KINDS, p=[0.35, 0.1, 0.15, 0.1, 0.15, 0.15])
+    kind = kind or rng.choice(BSDF_KINDS, p=BSDF_P)
     if kind == "diffuse":
         return f'<bsdf type="diffuse">{_rgb("reflectance", rng.uniform(0.05, 0.9, 3))}</bsdf>'
     if kind in ("conductor", "roughconductor"):
@@ -121,6 +147,17 @@ def _bsdf(rng, kind=None):
             body += (f'<string name="distribution" value="ggx"/>'
                      f'<float name="alpha" value="{rng.uniform(0.05, 0.6):.3f}"/>')
         return f'<bsdf type="{kind}">{body}</bsdf>'
+    if kind == "named_conductor":
+        body = f'<string name="material" value="{rng.choice(NAMED_CONDUCTORS)}"/>'
+        if rng.random() < 0.5:
+            return f'<bsdf type="conductor">{body}</bsdf>'
+        return (f'<bsdf type="roughconductor">{body}<string name="distribution" value="ggx"/>'
+                f'<float name="alpha" value="{rng.uniform(0.05, 0.8):.3f}"/></bsdf>')
+    if kind == "thindielectric":
+        body = f'<float name="int_ior" value="{rng.uniform(1.1, 2.0):.3f}"/>'
+        if rng.random() < 0.3:
+            body += _rgb("specular_transmittance", rng.uniform(0.3, 1.0, 3))
+        return f'<bsdf type="thindielectric">{body}</bsdf>'
     inner = rng.choice(["diffuse", "roughconductor", "conductor"])
     return f'<bsdf type="twosided">{_bsdf(rng, inner)}</bsdf>'
 
@@ -154,12 +191,52 @@ def _mesh_file(rng, name, kind):
     return name, data, shape, with_normals
 
 
+def _checkerboard(rng):
+    scale = rng.uniform(1.0, 6.0, 2)
+    return (f'<texture type="checkerboard" name="reflectance">{_rgb("color0", rng.uniform(0.05, 0.9, 3))}'
+            f'{_rgb("color1", rng.uniform(0.05, 0.9, 3))}<transform name="to_uv">'
+            f'<scale x="{scale[0]:.3f}" y="{scale[1]:.3f}"/></transform></texture>')
+
+
+def _png(rng):
+    """A small random sRGB PNG (bytes)."""
+    import io
+
+    from PIL import Image
+    pixels = rng.integers(0, 256, size=(int(rng.integers(2, 9)), int(rng.integers(2, 9)), 3))
+    out = io.BytesIO()
+    Image.fromarray(pixels.astype(np.uint8), "RGB").save(out, format="PNG")
+    return out.getvalue()
+
+
 class _Builder:
-    def __init__(self, rng):
-        self.rng = rng
+    def __init__(self, rng, extra):
+        self.rng, self.extra = rng, extra
         self.shapes = []
         self.files = {}
-        self.features = {"objects": [], "lights": [], "bsdfs": []}
+        self.features = {"objects": [], "lights": [], "bsdfs": [], "textures": []}
+
+    def textured(self, bsdf):
+        """``bsdf`` with, drawn from the ``extra`` stream, its diffuse reflectance sometimes
+        replaced by a checkerboard or a bitmap texture (a random PNG)."""
+        plain = bsdf.startswith('<bsdf type="diffuse"><rgb name="reflectance"')
+        if not plain or self.extra.random() >= 0.3:
+            return bsdf
+        if self.extra.random() < 0.5:
+            texture = _checkerboard(self.extra)
+            self.features["textures"].append("checkerboard")
+        else:
+            name = f"texture{len(self.files)}.png"
+            self.files[name] = _png(self.extra)
+            mode = self.extra.choice(["repeat", "mirror", "clamp"])
+            nearest = self.extra.random() < 0.3
+            texture = (f'<texture type="bitmap" name="reflectance"><string name="filename" value="{name}"/>'
+                       f'<string name="wrap_mode" value="{mode}"/>'
+                       + ('<string name="filter_type" value="nearest"/>' if nearest else "")
+                       + f'<transform name="to_uv"><scale value="{self.extra.uniform(0.5, 3):.3f}"/>'
+                       '</transform></texture>')
+            self.features["textures"].append(f"bitmap:{mode}")
+        return f'<bsdf type="diffuse">{texture}</bsdf>'
 
     def shape(self, kind, transform, bsdf=None, emitter=None, flip=False, face_normals=False):
         body = transform
@@ -174,6 +251,7 @@ class _Builder:
         if face_normals and kind in ("obj", "ply"):
             body += '<boolean name="face_normals" value="true"/>'
         if bsdf:
+            bsdf = self.textured(bsdf)
             body += bsdf
             self.features["bsdfs"].append(bsdf.split('"')[1] + ("/" + bsdf.split('"')[3] if "twosided" in bsdf else ""))
         if emitter:
@@ -181,10 +259,29 @@ class _Builder:
         self.shapes.append(f'<shape type="{kind}">{body}</shape>')
 
 
+def _rfilter(rng, features):
+    """A pixel filter: the box, a tent or a Gaussian (half of them Mitsuba's default, without
+    an ``<rfilter>``), with its ``features["rfilter"]``."""
+    kind = rng.choice(["box", "tent", "gaussian"])
+    if kind == "box":
+        features["rfilter"] = "box"
+        return '<rfilter type="box"/>'
+    if kind == "gaussian" and rng.random() < 0.5:
+        features["rfilter"] = "gaussian:default"
+        return ""
+    name, value = (("radius", rng.uniform(0.6, 2.0)) if kind == "tent"
+                   else ("stddev", rng.uniform(0.25, 0.8)))
+    features["rfilter"] = f"{kind}:{value:.3f}"
+    return f'<rfilter type="{kind}"><float name="{name}" value="{value:.3f}"/></rfilter>'
+
+
 def random_scene(seed: int, width=32, height=24) -> RandomScene:
     """The random scene of ``seed`` (same seed, same scene), ``width × height`` pixels."""
     rng = np.random.default_rng(seed)
-    b = _Builder(rng)
+    # analytic shapes and textures come from a stream of their own: the rest of a seed's
+    # scene does not depend on them
+    extra = np.random.default_rng([seed, 7])
+    b = _Builder(rng, extra)
     room = rng.choice(ROOM_KINDS, p=[0.5, 0.3, 0.2])
     half = rng.uniform(0.8, 2.0, 3)
     env = None
@@ -236,6 +333,21 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
                 bsdf=light_bsdf, emitter=f'<emitter type="area">{_rgb("radiance", radiance)}</emitter>',
                 flip=(rng.random() < 0.2) and kind == "rectangle", face_normals=True)   # see above
         b.features["lights"].append(str(kind))
+    for _ in range(int(extra.choice([0, 0, 1, 2]))):
+        centre = extra.uniform(-1, 1, 3) * inner
+        size = float(extra.uniform(0.15, 0.45) * half.min())
+        kind, transform = _analytic(extra, size, centre)
+        b.shape(kind, transform, bsdf=_bsdf(extra), flip=extra.random() < 0.2)
+        b.features["objects"].append(kind)
+    if extra.random() < 0.3:
+        size = float(extra.uniform(0.05, 0.3) * half.min())
+        kind, transform = _analytic(extra, size, extra.uniform(-1, 1, 3) * inner)
+        area = (4 * np.pi if kind == "sphere" else np.pi) * size * size
+        radiance = extra.uniform(0.2, 1.0, 3) * extra.uniform(0.3, 2.0) / area
+        b.shape(kind, transform, emitter=f'<emitter type="area">{_rgb("radiance", radiance)}</emitter>',
+                flip=kind == "disk" and extra.random() < 0.3)
+        b.features["lights"].append(str(kind))
+        lights += 1
     if env is None and lights == 0:
         env = rng.uniform(0.2, 1.0, 3)
 
@@ -254,6 +366,7 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
     b.features.update(max_depth=max_depth, rr_depth=rr_depth, hide_emitters=hide,
                       environment=env is not None)
     environment = (f'<emitter type="constant">{_rgb("radiance", env)}</emitter>' if env is not None else "")
+    rfilter = _rfilter(np.random.default_rng([seed, 8]), b.features)
     xml = f"""<scene version="3.0.0">
 <default name="spp" value="64"/>
 <integrator type="path"><integer name="max_depth" value="{max_depth}"/><integer name="rr_depth" value="{rr_depth}"/><boolean name="hide_emitters" value="{str(hide).lower()}"/></integrator>
@@ -261,7 +374,7 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
 <float name="fov" value="{rng.uniform(30, 90):.2f}"/><string name="fov_axis" value="{fov_axis}"/>
 <transform name="to_world"><lookat origin="{_v(origin)}" target="{_v(target)}" up="{_v(up)}"/></transform>
 <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
-<film type="hdrfilm"><integer name="width" value="{width}"/><integer name="height" value="{height}"/><rfilter type="box"/></film>
+<film type="hdrfilm"><integer name="width" value="{width}"/><integer name="height" value="{height}"/>{rfilter}</film>
 </sensor>
 {environment}
 {chr(10).join(b.shapes)}

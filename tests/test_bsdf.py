@@ -10,7 +10,8 @@ import pytest
 
 from jaxppg import vecmath
 from jaxppg.guiding import mixture, sdtree
-from jaxppg.render import bsdf, fresnel, microfacet
+from conductor_table import mitsuba_conductor_table
+from jaxppg.render import bsdf, conductors, fresnel, microfacet
 from sphere_chi2 import fine_grid, sphere_fit_pvalue
 
 mi = pytest.importorskip("mitsuba")
@@ -105,8 +106,28 @@ SPECS = [
      {**BECKMANN, "alpha": 0.5, "int_ior": 1.2, "ext_ior": 1.6, "nonlinear": True,
       "diffuse_reflectance": (0.9, 0.5, 0.1)}, None),
     ("twosided_roughplastic", "twosided", {}, ("roughplastic", {**GGX, "alpha": 0.2})),
+    # Mitsuba's named conductors, in its RGB values
+    ("conductor_Au", "conductor", {"material": "Au", "specular_reflectance": 0.9}, None),
+    ("roughconductor_Cu", "roughconductor", {**GGX, "alpha": 0.2, "material": "Cu"}, None),
+    ("thindielectric_default", "thindielectric", {}, None),
+    # total reflection at the faces beyond 24°; tinted lobes
+    ("thindielectric_inverted", "thindielectric",
+     {"int_ior": 1.0, "ext_ior": "diamond", "specular_reflectance": (0.9, 0.8, 0.7),
+      "specular_transmittance": (0.5, 0.7, 0.9)}, None),
 ]
 SPEC_IDS = [s[0] for s in SPECS]
+# compared with Mitsuba 3 with -m slow only
+SLOW_SPECS = [
+    ("conductor_Ag", "conductor", {"material": "Ag"}, None),
+    ("conductor_TiO2-e", "conductor", {"material": "TiO2-e"}, None),     # k ≈ 0
+    ("roughconductor_Al", "roughconductor", {**BECKMANN, "alpha": 0.3, "material": "Al"}, None),
+    ("roughconductor_Cr", "roughconductor", {**GGX, "alpha": 0.05, "material": "Cr"}, None),
+    ("roughconductor_d-C", "roughconductor", {"alpha": 0.5, "material": "d-C"}, None),  # k = 0
+    ("twosided_roughconductor_W", "twosided", {}, ("roughconductor", {"material": "W"})),
+    ("thindielectric_water", "thindielectric", {"int_ior": "water", "ext_ior": 1.2,
+                                                "specular_transmittance": 0.6}, None),
+    ("thindielectric_equal_ior", "thindielectric", {"int_ior": 1.4, "ext_ior": 1.4}, None),
+]
 
 
 def _random_specs(seed, count):
@@ -133,7 +154,10 @@ RANDOM_SPECS = _random_specs(11, 6)
 ALL_SPECS = SPECS + [(t + "_1e-4", t, {**GGX, "alpha": 1e-4}, None)
                      for t in ("roughconductor", "roughdielectric")]
 DELTA = {"twosided_conductor", "conductor_mirror", "conductor_etak", "dielectric_default", "dielectric_water",
-         "dielectric_inverted"}
+         "dielectric_inverted", "conductor_Au", "thindielectric_default", "thindielectric_inverted",
+         "conductor_Ag", "conductor_TiO2-e", "thindielectric_water", "thindielectric_equal_ior"}
+COMPARED = ([pytest.param(s, id=s[0]) for s in SPECS + RANDOM_SPECS]
+            + [pytest.param(s, id=s[0], marks=pytest.mark.slow) for s in SLOW_SPECS])
 
 
 def _material(spec):
@@ -237,7 +261,7 @@ def test_mitsuba_defaults():
         m = bsdf.make_material(t, {}, [])
         assert m.alpha == pytest.approx(0.1) and m.beckmann
         assert not bsdf.make_material(t, {"distribution": "GGX"}, []).beckmann
-    for t in ("dielectric", "roughdielectric"):
+    for t in ("dielectric", "roughdielectric", "thindielectric"):
         m = bsdf.make_material(t, {}, [])
         assert m.eta == pytest.approx(1.5046 / 1.000277)
         assert m.reflectance == (1, 1, 1) and m.transmittance == (1, 1, 1)
@@ -275,7 +299,13 @@ def test_diffuse_fresnel_reflectance_is_mitsubas():
     ("roughconductor", {"distribution": "phong"}, [], ["distribution", "ggx", "beckmann"]),
     ("roughdielectric", {"distribution": 1.0}, [], ["distribution", "ggx", "beckmann"]),
     ("roughconductor", {**GGX, "alpha_u": 0.1, "alpha_v": 0.3}, [], ["alpha_u", "alpha_v"]),
-    ("conductor", {"material": "Au"}, [], ["material", "eta", "k"]),
+    ("conductor", {"material": "au"}, [], ["material", "'au'", "Au", "none", "case"]),
+    ("roughconductor", {"material": "NONE"}, [], ["material", "none"]),
+    ("conductor", {"material": "Au", "eta": 1.0}, [], ["material", "eta"]),
+    ("roughconductor", {"material": "Au", "k": 1.0}, [], ["material", "'k'"]),
+    ("conductor", {"material": 1.0}, [], ["material", "string"]),
+    ("thindielectric", {"alpha": 0.1}, [], ["alpha", "thindielectric"]),
+    ("twosided", {}, [("thindielectric", {})], ["twosided", "thindielectric"]),
     ("dielectric", {"int_ior": "glass"}, [], ["int_ior", "glass", "bk7"]),
     ("dielectric", {"int_ior": 1.5, "ext_ior": 1.5}, [], ["int_ior", "ext_ior"]),
     ("dielectric", {"eta": 1.3}, [], ["eta", "dielectric"]),
@@ -299,6 +329,54 @@ def test_unsupported_input_names_the_parameter(type_name, props, nested, words):
         assert w in str(err.value), (w, str(err.value))
 
 
+@pytest.mark.parametrize("type_name,props,nested", [
+    ("conductor", {"material": "au"}, None), ("roughconductor", {"material": "NONE"}, None),
+    ("conductor", {"material": "Au", "eta": 1.0}, None),
+    ("roughconductor", {"material": "Au", "k": 1.0}, None),
+    ("twosided", {}, ("thindielectric", {}))])
+def test_mitsuba_refuses_the_same(type_name, props, nested):
+    """What `make_material` refuses above for named conductors and thin dielectrics, Mitsuba 3
+    refuses too (an unknown file, both material and eta, k left unused, a transmitter under
+    twosided); what it takes, Mitsuba takes."""
+    with pytest.raises(Exception):
+        _mitsuba(("", type_name, props, nested))
+    for spec in [("", "conductor", {"material": "none", "k": 2.0}, None),
+                 ("", "roughconductor", {"material": "Cu_palik"}, None),
+                 ("", "thindielectric", {"int_ior": 1.3, "ext_ior": 1.3}, None)]:
+        _mitsuba(spec)
+        _material(spec)
+
+
+def test_conductor_table_is_mitsubas():
+    """`conductors.CONDUCTORS` is what the installed Mitsuba 3 loads for each name it has
+    data for (`tests/conductor_table.py`), and a named conductor's eta and k are its entry."""
+    assert conductors.CONDUCTORS == mitsuba_conductor_table()
+    for name in ("Au", "Cu", "Ag", "a-C"):
+        for t in ("conductor", "roughconductor"):
+            m = bsdf.make_material(t, {"material": name}, [])
+            assert (m.cond_eta, m.cond_k) == conductors.CONDUCTORS[name]
+
+
+def test_thindielectric_closed_form():
+    """From either side: reflection (u_lobe = 0) to the mirror direction with probability
+    R' = R + T²R / (1 − R²), R the Fresnel reflectance at |cos θi| (float64, `fresnel`'s
+    closed form), T = 1 − R; transmission (u_lobe = 1) straight on, wo = −wi, with 1 − R'."""
+    cos = np.concatenate([np.linspace(-1, -0.01, 50), np.linspace(0.01, 1, 50)])
+    wi = np.stack([np.sqrt(1 - cos ** 2), 0 * cos, cos]).astype(np.float32)
+    n, eta = wi.shape[1], 1.5046 / 1.000277
+    c = np.abs(cos)
+    ct = np.sqrt(1 - (1 - c * c) / eta ** 2)
+    r = 0.5 * (((c - eta * ct) / (c + eta * ct)) ** 2 + ((ct - eta * c) / (ct + eta * c)) ** 2)
+    r_sheet = r + (1 - r) ** 2 * r / (1 - r * r)
+    mats = _table(("", "thindielectric", {}, None))
+    for u, wo, p in ((0.0, wi * np.array([[-1], [-1], [1]]), r_sheet), (1.0, -wi, 1 - r_sheet)):
+        s = SAMPLE(mats, jnp.zeros(n, jnp.int32), jnp.asarray(wi), jnp.full(n, u, jnp.float32),
+                   jnp.full((2, n), 0.5, jnp.float32))
+        assert np.all(np.asarray(s.delta)) and np.all(np.asarray(s.weight) == 1)
+        np.testing.assert_array_equal(np.asarray(s.wo), wo)
+        np.testing.assert_allclose(np.asarray(s.pdf), p, rtol=2e-5)
+
+
 def test_pack_materials_table():
     mats = bsdf.pack_materials([_material(s) for s in SPECS])
     m = len(SPECS)
@@ -318,7 +396,7 @@ def _close(ours, ref, rtol=2e-4, scale_atol=1e-6):
                           else bad)
 
 
-@pytest.mark.parametrize("spec", SPECS + RANDOM_SPECS, ids=SPEC_IDS + [s[0] for s in RANDOM_SPECS])
+@pytest.mark.parametrize("spec", COMPARED)
 def test_eval_and_pdf_match_mitsuba(spec):
     wi, wo = _direction_pairs()
     material = _material(spec)
@@ -340,7 +418,7 @@ def test_eval_and_pdf_match_mitsuba(spec):
     assert bad_p.size == 0, (wi[:, bad_p[0]], wo[:, bad_p[0]], p[bad_p[0]], p_ref[bad_p[0]])
 
 
-@pytest.mark.parametrize("spec", SPECS + RANDOM_SPECS, ids=SPEC_IDS + [s[0] for s in RANDOM_SPECS])
+@pytest.mark.parametrize("spec", COMPARED)
 def test_sample_matches_mitsuba(spec):
     """Non-delta: at Mitsuba's sampled directions our pdf equals its pdf and our f cos / pdf
     its weight. Delta: the same uniforms give the same lobe, direction, weight and

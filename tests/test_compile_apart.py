@@ -41,6 +41,7 @@ def compiled_while_timed(monkeypatch):
     jax.monitoring.unregister_event_duration_listener(listener)
 
 
+@pytest.mark.slow
 def test_nothing_compiles_while_a_guided_render_is_timed(compiled_while_timed):
     scene = jaxppg.load_scene(SCENES / "cornell-box.xml", res="11")
     result = integrator.render_ppg(scene, parameters.resolve("improved"), spp=7, nee="always")

@@ -8,7 +8,7 @@ draws the same cases): attribute values (out of range, NaN, Inf, huge, negative,
 wrong types), plugin types and tags, ids and references, deleted, duplicated, moved and
 deeply nested elements, mesh files (truncated, garbage, tokens and bytes replaced), and the
 XML's bytes (truncation, non-UTF-8 bytes, encodings, entity expansion). The case is written
-to its own folder beside every bundled mesh, under the names the scenes use.
+to its own folder beside every bundled mesh and image, under the names the scenes use.
 
 The slow test runs ``JAXPPG_FUZZ_CASES`` cases (10,000 by default):
 ``JAXPPG_FUZZ_CASES=20000 .venv/bin/pytest -m slow tests/test_fuzz.py``.
@@ -34,16 +34,18 @@ from jaxppg.errors import JaxppgError
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = sorted((ROOT / "scenes").glob("*.xml")) + sorted((ROOT / "tests" / "scenes").glob("*.xml"))
-# Every case folder holds all bundled meshes under the names the scenes give them.
+# Every case folder holds all bundled meshes and images under the names the scenes give them.
 MESHES = {"meshes/sphere-320.obj": ROOT / "scenes/meshes/sphere-320.obj",
           "meshes/sphere-5k.ply": ROOT / "scenes/meshes/sphere-5k.ply",
-          "ico.obj": ROOT / "tests/scenes/ico.obj"}
+          "ico.obj": ROOT / "tests/scenes/ico.obj",
+          **{f"textures/{p.name}": p for p in sorted((ROOT / "scenes" / "textures").glob("*.*"))
+             if p.suffix in (".png", ".exr")}}
 MESH_NAMES = sorted(MESHES)
 
 FAST_CASES = 300
 SLOW_CASES = int(os.environ.get("JAXPPG_FUZZ_CASES", "10000"))
 CASE_SECONDS = 60        # a load that takes longer counts as a hang
-RENDER_EVERY = 25        # render every 25th case that loads ...
+RENDER_EVERY = 10        # render every 10th case that loads ...
 RENDER_PIXELS = 64       # ... when its film is this small ...
 RENDERS = {"fast": 2, "slow": 40}   # ... at most this many times per test
 
@@ -251,8 +253,8 @@ def write_case(folder, case):
         mutate_tree(root, mutation, meshes)
     data = ET.tostring(root, encoding="utf-8")
     data = mutate_bytes(data, tail)
-    (folder / "meshes").mkdir(parents=True)
     for name, source in MESHES.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
         if name in meshes:
             (folder / name).write_bytes(meshes[name])
         else:
@@ -368,6 +370,7 @@ def test_many_mutated_scenes_load_or_fail_in_one_line(tmp_path_factory):
     assert fuzzer.count >= SLOW_CASES and fuzzer.rendered > 0
 
 
+@pytest.mark.slow
 @fuzz_settings(4)
 @given(case=cases(min_mutations=0))
 def test_mutated_scenes_through_the_command_line(tmp_path_factory, case):

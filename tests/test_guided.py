@@ -62,6 +62,7 @@ def test_presets_and_reference_names():
             parameters.resolve(None, bad)
 
 
+@pytest.mark.slow
 def test_a_wavefront_of_the_first_live_paths_gives_them_the_full_batchs_radiance():
     """The final iteration's last batch traces only its first ``count`` passes (``live``
     paths): they get exactly what the full batch gives them (each path's random numbers
@@ -107,7 +108,8 @@ def assert_matches_mitsuba(result, name, spp_ref, res=32, detectable=0.02):
     assert check.ok, str(check)
 
 
-@pytest.mark.parametrize("preset,nee", [("improved", "never"), ("paper", "always")])
+@pytest.mark.parametrize("preset,nee", [pytest.param("improved", "never", marks=pytest.mark.slow),
+                                        ("paper", "always")])
 def test_guided_cornell_box_matches_mitsuba(preset, nee):
     result = guided("cornell-box", 384, nee=nee, preset=preset)
     assert sum(it["spp"] for it in result.stats["iterations"]) == 384
@@ -144,6 +146,7 @@ def mean_learned_alpha(result):
     return result.stats["iterations"][-1]["mean_bsdf_fraction"]
 
 
+@pytest.mark.slow
 def test_learned_alpha_rises_on_near_specular_metal_under_a_large_light():
     assert mean_learned_alpha(guided("cornell-box-metal", 64, nee="never")) > 0.6
 
@@ -190,6 +193,7 @@ BSDF_ONLY = """<scene version="3.0.0">
 </scene>"""
 
 
+@pytest.mark.slow
 def test_guiding_with_alpha_one_traces_the_paths_of_bsdf_sampling(tmp_path):
     """With α = 1 every guided direction is the BSDF's own draw, so a guided trace must give
     each path the radiance the unguided tracer gives it (same rays, same random numbers,

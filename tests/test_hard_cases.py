@@ -182,6 +182,7 @@ GLASS_FURNACE = """<scene version="3.0.0">
 FURNACE_LE = (0.8, 1.0, 1.25)
 
 
+@pytest.mark.slow
 def test_light_only_through_glass_is_the_sky_in_a_white_furnace(tmp_path):
     """A white (albedo 1) box inside a closed glass shell under a uniform sky of radiance
     Le: nothing absorbs, so the radiance is Le everywhere, also what the camera sees of the
@@ -329,7 +330,7 @@ def test_hits_on_slivers_are_where_the_ray_meets_the_plane():
     soa = lambda a: jnp.asarray(a, jnp.float32)
     rows = Triangles(p0=soa(p0), e1=soa(p1 - p0), e2=soa(p2 - p0), ng=soa(up), n0=soa(up), n1=soa(up),
                      n2=soa(up), material=jnp.zeros(p0.shape[1], jnp.int32),
-                     radiance=soa(np.zeros_like(p0)), flat=jnp.asarray(True))
+                     radiance=soa(np.zeros_like(p0)), flat=jnp.asarray(True), uv=None)
     rng = np.random.default_rng(0)
     n = 20000
     target = np.stack([rng.uniform(-3, 3, n), np.zeros(n), rng.uniform(-3, 3, n)])
@@ -378,7 +379,8 @@ HARD_SPECS = ALL_SPECS + [("twosided_roughconductor_1e-4", "twosided", {},
 _SLOW_HARD = {"roughconductor_beckmann_0.01", "roughconductor_beckmann_0.05",
               "roughconductor_beckmann_0.8", "roughdielectric_beckmann_0.02",
               "roughdielectric_beckmann_0.8", "plastic_rgb_nonlinear", "plastic_inverted",
-              "roughplastic_0.05", "roughplastic_0.8", "roughplastic_beckmann_inverted"}
+              "roughplastic_0.05", "roughplastic_0.8", "roughplastic_beckmann_inverted",
+              "conductor_Au", "roughconductor_Cu", "thindielectric_inverted"}
 HARD_PARAMS = [pytest.param(s, id=s[0], marks=pytest.mark.slow) if s[0] in _SLOW_HARD
                else pytest.param(s, id=s[0]) for s in HARD_SPECS]
 

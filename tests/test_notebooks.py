@@ -28,6 +28,7 @@ def test_committed_with_outputs(path):
     assert first.startswith("size full"), first
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("JAXPPG_NOTEBOOK_SIZE", "small")     # the kernel inherits the environment

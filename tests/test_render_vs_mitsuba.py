@@ -5,8 +5,9 @@ both renders' sample variances, and the image means within 1 % — with enough s
 the standard error of that difference (its channels taken as fully correlated, as a pixel's
 are under a white light) is under 0.25 %, so a correct renderer passes the 1 %
 test by 4σ and a 2 % error cannot hide. The spp per scene and mode below are what that
-needs at 32×32; the expensive cases run with ``-m slow``. A scene of the plastics, written
-here, is rendered by both the path tracer and the guided one.
+needs at 32×32; the expensive cases run with ``-m slow``. Scenes written here on one stage
+are rendered by the path tracer and the guided one (plastics, textures) or by the path
+tracer (named conductors behind a thin dielectric pane).
 """
 import pytest
 
@@ -30,6 +31,8 @@ CASES = {
     ("cornell-box-glass", "never"): (16384, True),
     ("cornell-box-metal", "always"): (4096, True),
     ("cornell-box-metal", "never"): (4096, True),
+    ("textured-spheres", "always"): (1536, False),
+    ("textured-spheres", "never"): (8192, True),    # the sun: se 0.29 % at 4096
 }
 
 
@@ -54,7 +57,9 @@ def test_bundled_scene_matches_mitsuba(name, nee):
     assert_agrees(ours, var_ours, ref, var_ref)
 
 
-PLASTICS = """<scene version="3.0.0">
+# a camera, an area light and the environment over a floor, for two spheres (MESH) of the
+# BSDFs under test
+STAGE = """<scene version="3.0.0">
     <integrator type="path"><integer name="max_depth" value="6"/></integrator>
     <sensor type="perspective">
         <float name="fov" value="45"/>
@@ -72,25 +77,51 @@ PLASTICS = """<scene version="3.0.0">
     </shape>
     <shape type="rectangle">
         <transform name="to_world"><scale value="5"/><rotate x="1" angle="-90"/></transform>
-        <bsdf type="roughplastic"><rgb name="diffuse_reflectance" value="0.5, 0.45, 0.4"/></bsdf>
+        FLOOR
     </shape>
+"""
+
+
+def _on_stage(floor, left, right, more=""):
+    """A `STAGE` scene with the ``floor`` BSDF, spheres (MESH) of BSDFs ``left`` and
+    ``right``, and the shapes ``more``."""
+    spheres = "".join(f"""
     <shape type="obj">
         <string name="filename" value="MESH"/>
-        <transform name="to_world"><scale value="0.6"/><translate x="-0.75" y="0.6"/></transform>
-        <bsdf type="plastic"><rgb name="diffuse_reflectance" value="0.1, 0.3, 0.7"/></bsdf>
-    </shape>
-    <shape type="obj">
-        <string name="filename" value="MESH"/>
-        <transform name="to_world"><scale value="0.6"/><translate x="0.75" y="0.6"/></transform>
-        <bsdf type="roughplastic">
+        <transform name="to_world"><scale value="0.6"/><translate x="{x}" y="0.6"/></transform>
+        {bsdf}
+    </shape>""" for x, bsdf in ((-0.75, left), (0.75, right)))
+    return STAGE.replace("FLOOR", floor) + spheres + more + "\n</scene>\n"
+
+
+PLASTICS = _on_stage(
+    '<bsdf type="roughplastic"><rgb name="diffuse_reflectance" value="0.5, 0.45, 0.4"/></bsdf>',
+    '<bsdf type="plastic"><rgb name="diffuse_reflectance" value="0.1, 0.3, 0.7"/></bsdf>',
+    """<bsdf type="roughplastic">
             <string name="distribution" value="ggx"/><float name="alpha" value="0.3"/>
             <rgb name="diffuse_reflectance" value="0.8, 0.3, 0.1"/>
             <boolean name="nonlinear" value="true"/>
-        </bsdf>
-    </shape>
-</scene>
-"""
+        </bsdf>""")
 PLASTICS_SPP = 512
+
+
+def _write_spheres(path, xml):
+    """``xml`` (a `STAGE` scene) written to ``path``, its spheres a bundled mesh."""
+    path.write_text(xml.replace("MESH", (SCENES / "meshes" / "sphere-320.obj").as_posix()))
+    return path
+
+
+def assert_renders_agree(path, spp, integrator="path"):
+    """jaxppg's render of ``path`` (``integrator`` ``path`` or ``ppg`` with the improved
+    preset, NEE on, ``spp``) agrees with Mitsuba 3's at 2 · ``spp``."""
+    scene = jaxppg.load_scene(path)
+    if integrator == "path":
+        ours, var_ours, _ = render_with_variance(scene, spp, nee="always")
+    else:
+        result = render_ppg(scene, parameters.resolve("improved"), spp=spp, nee="always")
+        ours, var_ours = result.image, result.variance
+    ref, var_ref = mitsuba_render(path, 2 * spp)
+    assert_agrees(ours, var_ours, ref, var_ref)
 
 
 @pytest.mark.parametrize("integrator", ["path", pytest.param("ppg", marks=[pytest.mark.slow])])
@@ -99,13 +130,82 @@ def test_plastics_match_mitsuba(tmp_path, integrator):
     floor (Mitsuba's defaults: Beckmann α 0.1, polypropylene in air), under an area light
     and the environment, NEE on: the path tracer's and the guided one's renders (the guide
     sees the smooth plastic's delta lobe) agree with Mitsuba 3's."""
-    path = tmp_path / "plastics.xml"
-    path.write_text(PLASTICS.replace("MESH", (SCENES / "meshes" / "sphere-320.obj").as_posix()))
-    scene = jaxppg.load_scene(path)
-    if integrator == "path":
-        ours, var_ours, _ = render_with_variance(scene, PLASTICS_SPP, nee="always")
-    else:
-        result = render_ppg(scene, parameters.resolve("improved"), spp=PLASTICS_SPP, nee="always")
-        ours, var_ours = result.image, result.variance
-    ref, var_ref = mitsuba_render(path, 2 * PLASTICS_SPP)
-    assert_agrees(ours, var_ours, ref, var_ref)
+    assert_renders_agree(_write_spheres(tmp_path / "plastics.xml", PLASTICS), PLASTICS_SPP, integrator)
+
+
+CONDUCTORS_PANE = _on_stage(
+    '<bsdf type="diffuse"><rgb name="reflectance" value="0.5, 0.45, 0.4"/></bsdf>',
+    '<bsdf type="conductor"><string name="material" value="Au"/></bsdf>',
+    """<bsdf type="roughconductor"><string name="material" value="Cu"/>
+            <string name="distribution" value="ggx"/><float name="alpha" value="0.3"/></bsdf>""",
+    """
+    <shape type="rectangle">
+        <transform name="to_world"><scale x="1.1" y="0.8" z="1"/><rotate x="1" angle="-15"/>
+            <rotate y="1" angle="25"/><translate x="0.2" y="0.7" z="1.8"/></transform>
+        <bsdf type="thindielectric"><string name="int_ior" value="diamond"/>
+            <rgb name="specular_transmittance" value="0.7, 0.85, 0.95"/></bsdf>
+    </shape>""")
+
+
+def test_named_conductors_and_thin_pane_match_mitsuba(tmp_path):
+    """A smooth gold and a rough copper sphere (GGX α 0.3; Mitsuba's RGB values of the named
+    materials) seen partly through a tinted thin dielectric pane of diamond's IOR (taking
+    its reflectance as one face's R, not 2R / (1 + R) over its inter-reflections, fails
+    this), NEE on: shadow rays stop at the pane in both renderers."""
+    assert_renders_agree(_write_spheres(tmp_path / "conductors.xml", CONDUCTORS_PANE), PLASTICS_SPP)
+
+
+TEXTURED = STAGE.replace("FLOOR", """<bsdf type="diffuse">
+            <texture type="checkerboard" name="reflectance">
+                <rgb name="color0" value="0.8, 0.75, 0.7"/><rgb name="color1" value="0.1, 0.15, 0.3"/>
+                <transform name="to_uv"><scale value="6"/></transform>
+            </texture></bsdf>""") + """
+    <texture type="bitmap" id="photo">
+        <string name="filename" value="photo.png"/>
+        <transform name="to_uv"><scale x="2" y="1.5"/><translate x="0.1"/></transform>
+    </texture>
+    <shape type="cube">
+        <transform name="to_world"><scale value="0.45"/><rotate y="1" angle="30"/>
+            <translate x="-0.8" y="0.45"/></transform>
+        <bsdf type="diffuse"><ref name="reflectance" id="photo"/></bsdf>
+    </shape>
+    <shape type="obj">
+        <string name="filename" value="MESH"/>
+        <transform name="to_world"><scale value="0.55"/><translate x="0.6" y="0.55" z="0.3"/></transform>
+        <bsdf type="roughplastic">
+            <string name="distribution" value="ggx"/><float name="alpha" value="0.2"/>
+            <texture type="bitmap" name="diffuse_reflectance">
+                <string name="filename" value="stripes.exr"/>
+                <string name="wrap_mode" value="mirror"/><string name="filter_type" value="nearest"/>
+            </texture>
+        </bsdf>
+    </shape>
+</scene>
+"""
+
+
+def _texture_images(folder):
+    """The textured scene's images: an sRGB PNG of smooth colour ramps and a linear EXR of
+    coloured stripes, both made here."""
+    import numpy as np
+    import OpenEXR
+    from PIL import Image
+    y, x = np.mgrid[0:24, 0:40] / np.array([24.0, 40.0])[:, None, None]
+    png = np.stack([x, y, 0.5 + 0.5 * np.sin(9 * x * y)], axis=-1)
+    Image.fromarray(np.round(255 * png).astype(np.uint8), "RGB").save(folder / "photo.png")
+    stripes = np.zeros((8, 6, 3), np.float32)
+    stripes[:, :, 0] = np.linspace(0.1, 0.9, 6)
+    stripes[::2, :, 1] = 0.7
+    stripes[:, :, 2] = 0.2
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"RGB": stripes}).write(str(folder / "stripes.exr"))
+
+
+@pytest.mark.parametrize("integrator", ["path", pytest.param("ppg", marks=[pytest.mark.slow])])
+def test_textures_match_mitsuba(tmp_path, integrator):
+    """A checkerboard floor, a cube with an sRGB bitmap (shared by id, scaled ``to_uv``) and a
+    rough plastic sphere with a nearest-filtered, mirrored EXR bitmap on its base, NEE on:
+    both of jaxppg's integrators agree with Mitsuba 3 (interpolating a hit's uv with its
+    barycentrics swapped fails this)."""
+    _texture_images(tmp_path)
+    assert_renders_agree(_write_spheres(tmp_path / "textured.xml", TEXTURED), PLASTICS_SPP, integrator)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -15,6 +16,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import report  # noqa: E402
 
 
+@pytest.mark.slow
 def test_tiny_report(tmp_path):
     out = tmp_path / "report"
     # its own compilation cache, so that programs the tiny run compiles twice (the same

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxppg.errors import SceneError
+from jaxppg.render import analytic as analytic_shapes
 from jaxppg.scene import load_description
 
 SENSOR = """<sensor type="perspective" id="cam">
@@ -177,11 +178,17 @@ def assert_geometry_matches_mitsuba(mi, path):
     """
     d = load_quiet(path)
     scene = mi.load_file(str(path), optimize=False)     # no merging of shapes
-    assert len(d.p0) == sum(sh.face_count() if sh.is_mesh() else 2 for sh in scene.shapes())
+    analytic = (int(mi.ShapeType.Sphere), int(mi.ShapeType.Disk))
+    meshes = [sh for sh in scene.shapes() if int(sh.shape_type()) not in analytic]
+    assert len(d.p0) == sum(sh.face_count() for sh in meshes)
+    assert len(d.analytic) == len(scene.shapes()) - len(meshes)
     p0, p1, p2 = (x.astype(np.float64) for x in (d.p0, d.p1, d.p2))
     cross = np.cross(p1 - p0, p2 - p0)
     area = 0.5 * np.linalg.norm(cross, axis=1)
-    assert area.sum() == pytest.approx(sum(sh.surface_area() for sh in scene.shapes()), rel=1e-5)
+    assert area.sum() == pytest.approx(sum(sh.surface_area() for sh in meshes), rel=1e-5)
+    shape_area = sum(analytic_shapes.describe(*shape[:3])[4] for shape in d.analytic)
+    assert shape_area == pytest.approx(sum(sh.surface_area() for sh in scene.shapes()
+                                           if sh not in meshes), rel=1e-5)
     ng = cross / (2 * area[:, None])
     ns = (d.n0 + d.n1 + d.n2).astype(np.float64)
     ns /= np.linalg.norm(ns, axis=1, keepdims=True)
@@ -422,12 +429,9 @@ def test_guided_path_params_are_raw(tmp_path):
 
 
 def test_harmless_substitutions_warn(tmp_path):
-    gaussian = SENSOR.replace('<rfilter type="box"/>', '<rfilter type="gaussian"/>')
-    with pytest.warns(UserWarning, match="gaussian.*box"):
-        load_description(write_scene(tmp_path, "", sensor=gaussian))
-    no_filter = SENSOR.replace('<rfilter type="box"/>', "")
-    with pytest.warns(UserWarning, match="default is gaussian"):
-        load_description(write_scene(tmp_path, "", sensor=no_filter))
+    mitchell = SENSOR.replace('<rfilter type="box"/>', '<rfilter type="mitchell"/>')
+    with pytest.warns(UserWarning, match="mitchell.*box"):
+        load_description(write_scene(tmp_path, "", sensor=mitchell))
     stratified = SENSOR.replace("<film", '<sampler type="stratified"><integer '
                                          'name="sample_count" value="9"/></sampler><film')
     with pytest.warns(UserWarning, match="independent"):
@@ -471,17 +475,18 @@ def test_missing_version_and_unknown_tags(tmp_path):
     bad(tmp_path, "<medium type=\"homogeneous\"/>", "<medium", "<medium type=\"homogeneous\">",
         "unsupported element")
     bad(tmp_path, '<shape type="cube"><texture type="bitmap"/></shape>', "<texture",
-        "textures are not supported")
-    bad(tmp_path, '<shape type="cube"><bsdf type="diffuse"><texture type="checkerboard" '
-                  'name="reflectance"/></bsdf></shape>', "<texture", "textures are not supported")
+        "supported only on a BSDF's colour parameters")
+    bad(tmp_path, '<shape type="cube"><emitter type="area"><texture type="checkerboard" '
+                  'name="radiance"/></emitter></shape>', "<texture",
+        "supported only on a BSDF's colour parameters")
 
 
 @pytest.mark.parametrize("body, marker, fragments", [
-    ('<shape type="sphere"/>', "sphere", ("<shape type=\"sphere\">", "unsupported shape type")),
+    ('<shape type="cylinder"/>', "cylinder", ("<shape type=\"cylinder\">", "unsupported shape type")),
     ('<integrator type="volpath"/>', "volpath", ("<integrator type=\"volpath\">",)),
     ('<shape type="cube"><bsdf type="blendbsdf"/></shape>', "blendbsdf",
      ("<bsdf type=\"blendbsdf\">", "blendbsdf")),
-    ('<emitter type="point"/>', "point", ("<emitter type=\"point\">",)),
+    ('<emitter type="projector"/>', "projector", ("<emitter type=\"projector\">", "point, spot")),
     ('<shape type="rectangle">\n<float name="radius" value="1"/></shape>', "radius",
      ("<float name=\"radius\"", "unsupported parameter 'radius'")),
     ('<shape type="cube"><bsdf type="diffuse">\n<float name="roughness" value="1"/></bsdf></shape>',
@@ -1130,3 +1135,19 @@ def test_repeated_warnings_are_summarised_once_per_kind(tmp_path):
     rotation = next(m for m in messages if "rotation" in m)
     assert rotation.startswith("rotation axes that are not unit length, 2 times: ")
     assert all(len(m.splitlines()) == 1 for m in messages)
+
+
+@pytest.mark.parametrize("element", ['<spectrum name="radiance" value="4"/>',
+                                     '<float name="radiance" value="4"/>',
+                                     '<rgb name="radiance" value="4, 2, 1"/>'])
+def test_emitter_colours_are_read_as_mitsuba_reads_them(tmp_path, element):
+    """A uniform ``<spectrum>`` on an emitter is not grey in Mitsuba 3's RGB variants (a flat
+    spectrum under sRGB's D65 white point); ``<float>`` and ``<rgb>`` are taken as given."""
+    mi = pytest.importorskip("mitsuba")
+    mi.set_variant("scalar_rgb")
+    path = write_scene(tmp_path, f'<emitter type="constant">{element}</emitter>')
+    ours = load_description(path).env_radiance
+    si = mi.SurfaceInteraction3f()
+    si.wi = mi.Vector3f(0, 0, 1)
+    theirs = np.array(mi.load_file(str(path)).emitters()[0].eval(si))
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5)

@@ -2,16 +2,17 @@
 
 Kinds: ``diffuse``, ``conductor`` (smooth), ``roughconductor`` (Beckmann or GGX),
 ``dielectric`` (smooth), ``roughdielectric`` (Beckmann or GGX), ``plastic`` and
-``roughplastic`` (a diffuse base under a smooth or rough dielectric coating); ``twosided`` is
-a flag on its nested material. Parameter names and defaults are Mitsuba 3's. Device
+``roughplastic`` (a diffuse base under a smooth or rough dielectric coating),
+``thindielectric`` (a thin sheet: mirror reflection or straight transmission); ``twosided``
+is a flag on its nested material. Parameter names and defaults are Mitsuba 3's. Device
 functions work in the local shading frame (z = normal), ``wi`` towards the previous vertex,
 ``wo`` the queried/sampled direction, and return ``f(wi, wo) |cos θo|`` like Mitsuba's
 ``BSDF::eval`` in radiance mode.
 
-A material has delta lobes only (smooth conductor and dielectric), smooth lobes only, or
-both (the smooth plastic: a delta specular lobe over its diffuse base). `eval_pdf` gives the
-smooth lobes' f·cos and density, the latter times the probability that `sample` picks them,
-as Mitsuba's ``eval``/``pdf`` do; `sample` returns a delta lobe's sample with ``delta`` set,
+A material has delta lobes only (smooth conductor, smooth and thin dielectric), smooth lobes
+only, or both (the smooth plastic: a delta specular lobe over its diffuse base). `eval_pdf`
+gives the smooth lobes' f·cos and density, the latter times the probability that `sample`
+picks them, as Mitsuba's ``eval``/``pdf`` do; `sample` returns a delta lobe's sample with ``delta`` set,
 its lobe probability as ``pdf`` and its throughput as ``weight``.
 """
 from dataclasses import dataclass, replace
@@ -21,13 +22,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxppg.render import fresnel, microfacet, warp
+from jaxppg.render import conductors, fresnel, microfacet, warp
+from jaxppg.render.texture import Texture
 from jaxppg.vecmath import dot, once, take
 
-DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC, PLASTIC, ROUGHPLASTIC = range(7)
+(DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC, PLASTIC, ROUGHPLASTIC,
+ THINDIELECTRIC) = range(8)
 KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "roughconductor": ROUGHCONDUCTOR,
          "dielectric": DIELECTRIC, "roughdielectric": ROUGHDIELECTRIC, "plastic": PLASTIC,
-         "roughplastic": ROUGHPLASTIC}
+         "roughplastic": ROUGHPLASTIC, "thindielectric": THINDIELECTRIC}
 
 # Mitsuba 3's named indices of refraction (include/mitsuba/render/ior.h).
 IOR_TABLE = {
@@ -50,6 +53,7 @@ _ALLOWED = {
                         "distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"},
     "plastic": _PLASTIC,
     "roughplastic": _PLASTIC | {"distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"},
+    "thindielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
     "twosided": set(),
 }
 
@@ -59,13 +63,16 @@ class Material:
     """One BSDF with Mitsuba 3's defaults resolved (host side, plain Python values).
 
     ``reflectance`` is the diffuse albedo or the ``specular_reflectance`` factor; ``eta`` the
-    relative IOR int/ext of a dielectric or a plastic's coating; ``cond_eta``/``cond_k`` the
-    conductor's complex IOR (Mitsuba's ``material="none"`` is eta = 0, k = 1, i.e.
-    Fresnel = 1); ``alpha`` and ``beckmann`` the microfacet roughness and distribution
-    (Beckmann, else GGX) of rough kinds. Plastics also have their base's ``diffuse``
+    relative IOR int/ext of a dielectric (smooth, rough or thin) or a plastic's coating;
+    ``cond_eta``/``cond_k`` the conductor's complex IOR (Mitsuba's ``material="none"`` is
+    eta = 0, k = 1, i.e. Fresnel = 1; a named material's are `conductors.CONDUCTORS`);
+    ``alpha`` and ``beckmann`` the microfacet roughness and distribution (Beckmann, else GGX)
+    of rough kinds. Plastics also have their base's ``diffuse``
     albedo (``diffuse_reflectance``), ``nonlinear``, the ``specular_weight`` that steers
     lobe sampling, the coating's ``internal`` diffuse reflectance and, rough, its
-    ``transmittance_table`` t(μ_k) (`microfacet.interface_albedos`).
+    ``transmittance_table`` t(μ_k) (`microfacet.interface_albedos`). ``textures`` pairs
+    the rows ``reflectance``, ``transmittance`` and ``diffuse`` with the `Texture` that
+    replaces them at each hit; the row itself then holds the texture's mean.
     """
     kind: str
     reflectance: tuple = (0.5, 0.5, 0.5)
@@ -81,6 +88,7 @@ class Material:
     specular_weight: float = 0.0
     internal: float = 0.0
     transmittance_table: tuple = ()
+    textures: tuple = ()
 
 
 def _rgb(type_name, name, value):
@@ -147,17 +155,26 @@ def _roughness(type_name, props):
 
 
 def _conductor_ior(type_name, props):
-    """(eta, k) of a conductor: ``material="none"`` → (0, 1); explicit eta/k (defaults 0, 1)."""
+    """(eta, k) of a conductor as Mitsuba 3 resolves them: where ``eta`` is given or
+    ``material`` is ``"none"`` (its default), the rgb ``eta`` and ``k`` (defaults 0 and 1, the
+    ideal mirror), ``material`` then being "none"; else the named material's RGB values
+    (`conductors.CONDUCTORS`, case-sensitive names), which leave ``k`` unused."""
     material = props.get("material", "none")
     if not isinstance(material, str):
         raise ValueError(f"{type_name}: parameter 'material' must be a string")
-    if material.lower() != "none":
-        if "eta" in props or "k" in props:
+    if "eta" in props or material == "none":
+        if material != "none":
             raise ValueError(f"{type_name}: give either parameter 'material' or eta/k, not both")
-        raise ValueError(f"{type_name}: parameter 'material'={material!r} (tabulated spectral "
-                         "data) is not supported; give 'eta' and 'k' as rgb values instead")
-    return (_rgb(type_name, "eta", props.get("eta", 0.0)),
-            _rgb(type_name, "k", props.get("k", 1.0)))
+        return (_rgb(type_name, "eta", props.get("eta", 0.0)),
+                _rgb(type_name, "k", props.get("k", 1.0)))
+    if "k" in props:
+        raise ValueError(f"{type_name}: parameter 'k' is unused with 'material'={material!r}; "
+                         "give either parameter 'material' or eta/k, not both")
+    if material not in conductors.CONDUCTORS:
+        raise ValueError(f"{type_name}: parameter 'material': unknown conductor {material!r} "
+                         "(names are case-sensitive); valid names: none, "
+                         + ", ".join(conductors.CONDUCTORS))
+    return conductors.CONDUCTORS[material]
 
 
 def _plastic(type_name, props):
@@ -189,17 +206,43 @@ def _plastic(type_name, props):
                    transmittance_table=table)
 
 
+# The parameters that take a texture, and the `Material` row each one fills.
+TEXTURED = {"reflectance": "reflectance", "specular_reflectance": "reflectance",
+            "specular_transmittance": "transmittance", "diffuse_reflectance": "diffuse"}
+
+
+def _textured(type_name, props):
+    """``(props, textures)``: the `Texture` values of ``props`` replaced by their means
+    (which steer a plastic's lobe choice, as in Mitsuba 3), and ``(row, Texture)`` pairs."""
+    textures = []
+    for name, value in props.items():
+        if isinstance(value, Texture):
+            if name not in TEXTURED:
+                raise ValueError(f"{type_name}: parameter '{name}' does not take a texture here "
+                                 f"(textured parameters: {', '.join(TEXTURED)})")
+            textures.append((TEXTURED[name], value))
+    plain = {k: (v.mean if isinstance(v, Texture) else v) for k, v in props.items()}
+    return plain, tuple(textures)
+
+
 def make_material(type_name: str, props: dict, nested: list) -> Material:
-    """A :class:`Material` from a Mitsuba 3 ``<bsdf type=...>`` with parsed ``props``.
+    """A :class:`Material` from a Mitsuba 3 ``<bsdf type=...>`` with parsed ``props``, where
+    a `Texture` may stand for a colour parameter (`TEXTURED`).
 
     Raises ``ValueError`` naming the parameter (and the BSDF type) for anything outside the
     supported subset; the scene loader adds the file, line and element. Rough kinds are
     isotropic, Beckmann (Mitsuba's default) or GGX; ``sample_visible`` is accepted but visible
-    normals are always sampled (same image, less noise); named conductors ("Au", ...) are
-    refused in favour of explicit rgb ``eta``/``k``; ``twosided`` takes one non-transmissive
-    BSDF and returns it with ``twosided=True``. Textured parameters are refused by the scene
-    loader before they get here.
+    normals are always sampled (same image, less noise); named conductors ("Au", ...) take
+    Mitsuba 3's RGB values (`conductors`); ``twosided`` takes one non-transmissive BSDF (not
+    a dielectric of any kind) and returns it with ``twosided=True``, textures included.
     """
+    props, textures = _textured(type_name, props)
+    material = _make_material(type_name, props, nested)
+    return replace(material, textures=material.textures + textures)
+
+
+def _make_material(type_name, props, nested):
+    """`make_material` with plain values in ``props``."""
     if type_name not in _ALLOWED:
         raise ValueError(f"unsupported BSDF type '{type_name}' "
                          f"(supported: {', '.join(_ALLOWED)})")
@@ -210,7 +253,7 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
         if len(nested) != 1:
             raise ValueError(f"twosided: needs exactly one nested BSDF, got {len(nested)}")
         inner = nested[0]
-        if inner.kind in ("dielectric", "roughdielectric"):
+        if inner.kind in ("dielectric", "roughdielectric", "thindielectric"):
             raise ValueError(f"twosided: the nested BSDF '{inner.kind}' transmits; "
                              "only non-transmissive BSDFs can be nested")
         if inner.twosided:
@@ -233,7 +276,8 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
                         beckmann=beckmann)
     int_ior = _ior(type_name, "int_ior", props.get("int_ior", "bk7"))
     ext_ior = _ior(type_name, "ext_ior", props.get("ext_ior", "air"))
-    if int_ior == ext_ior:
+    # equal IORs leave a thin sheet only its transmission, which Mitsuba 3 accepts
+    if int_ior == ext_ior and type_name != "thindielectric":
         raise ValueError(f"{type_name}: parameters 'int_ior' and 'ext_ior' must differ")
     spec_t = _rgb(type_name, "specular_transmittance", props.get("specular_transmittance", 1.0))
     alpha, beckmann = (_roughness(type_name, props) if type_name == "roughdielectric"
@@ -257,25 +301,37 @@ class Materials(NamedTuple):
     transmittance: object  # float32 [3, M], specular_transmittance
     cond_eta: object      # float32 [3, M]
     cond_k: object        # float32 [3, M]
+    diffuse: object       # float32 [3, M], a plastic's base tint (`plastic_tint`; else 0)
     index: object         # int32 [M], the material id
     coating: object       # float32 [M · COATING], per material `_coating_row`, row-major
 
 
-COATING = 4 + microfacet.ALBEDO_RES   # columns of a `_coating_row`
+COATING = 3 + microfacet.ALBEDO_RES   # columns of a `_coating_row`
+
+
+def plastic_tint(diffuse, internal, nonlinear, eta):
+    """The tint ρ of a plastic's diffuse term: ρ = ρ_d / (1 − R ρ_d) / η² where ``nonlinear``
+    (0 or 1), else ρ_d / (1 − R) / η², R the coating's ``internal`` diffuse reflectance
+    (numpy or jax values alike)."""
+    return diffuse / (1.0 - internal * (nonlinear * diffuse + (1.0 - nonlinear))) / (eta * eta)
 
 
 def _coating_row(m: Material):
-    """A plastic's ``[w, ρ (rgb), t(μ_0) … t(μ_63)]``: the specular sampling weight w, the
-    diffuse term's tint ρ = ρ_d / (1 − R ρ_d) / η² (``nonlinear``; else ρ_d / (1 − R) / η²,
-    R the coating's internal reflectance) and the rough coating's transmittance table
-    (zeros for the smooth one); all zeros for other kinds."""
+    """A plastic's ``[w, R, nonlinear, t(μ_0) … t(μ_63)]``: the specular sampling weight w,
+    the coating's internal reflectance R, ``nonlinear`` as 0 or 1 (for `textured_tint`) and
+    the rough coating's transmittance table (zeros for the smooth one); zeros for other kinds."""
     row = np.zeros(COATING)
     if m.kind in ("plastic", "roughplastic"):
-        d = np.asarray(m.diffuse)
-        row[0] = m.specular_weight
-        row[1:4] = d / (1.0 - m.internal * (d if m.nonlinear else 1.0)) / (m.eta * m.eta)
-        row[4:4 + len(m.transmittance_table)] = m.transmittance_table
+        row[:3] = m.specular_weight, m.internal, float(m.nonlinear)
+        row[3:3 + len(m.transmittance_table)] = m.transmittance_table
     return row
+
+
+def _diffuse_row(m: Material):
+    """The `Materials.diffuse` column of ``m``."""
+    if m.kind not in ("plastic", "roughplastic"):
+        return np.zeros(3)
+    return plastic_tint(np.asarray(m.diffuse), m.internal, float(m.nonlinear), m.eta)
 
 
 def pack_materials(materials) -> Materials:
@@ -294,6 +350,7 @@ def pack_materials(materials) -> Materials:
         eta=jnp.asarray(np.array([m.eta for m in materials], np.float32)),
         reflectance=col("reflectance"), transmittance=col("transmittance"),
         cond_eta=col("cond_eta"), cond_k=col("cond_k"),
+        diffuse=jnp.asarray(np.array([_diffuse_row(m) for m in materials], np.float32).T),
         index=jnp.arange(len(materials), dtype=jnp.int32),
         coating=jnp.asarray(np.concatenate([_coating_row(m) for m in materials]), jnp.float32))
 
@@ -394,7 +451,12 @@ def _coating_at(g, column):
 
 def _tinted(g, value):
     """``[3, N]``: ``value`` ``[N]`` times the tint ρ of a plastic's base (0 for other kinds)."""
-    return jnp.stack([_coating_at(g, c) for c in (1, 2, 3)]) * value
+    return g.diffuse * value
+
+
+def textured_tint(g, diffuse):
+    """`plastic_tint` of the diffuse reflectances ``diffuse [3, N]`` for the rays' plastics."""
+    return plastic_tint(diffuse, _coating_at(g, 1), _coating_at(g, 2), g.eta)
 
 
 def _coating_transmittance(g, cos):
@@ -403,7 +465,7 @@ def _coating_transmittance(g, cos):
     interpolated as Mitsuba does, at k = min(⌊63 cos θ⌋, 62) and the fraction 63 cos θ − k."""
     x = jnp.clip(cos, 0.0, 1.0) * (microfacet.ALBEDO_RES - 1)
     k = jnp.minimum(x.astype(jnp.int32), microfacet.ALBEDO_RES - 2)
-    t0, t1 = _coating_at(g, 4 + k), _coating_at(g, 5 + k)
+    t0, t1 = _coating_at(g, 3 + k), _coating_at(g, 4 + k)
     table = t0 + (t1 - t0) * (x - k)
     return jnp.where(g.kind == ROUGHPLASTIC, table, 1.0 - fresnel.dielectric(cos, g.eta)[0])
 
@@ -489,6 +551,9 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
     reflection or refraction about m; the rough dielectric reflects with probability F(wi·m).
     Smooth kinds use m = n. Weights: diffuse ρ; conductor F_c ρ_s G1(wo); dielectric
     ρ_s G1(wo) (reflection) or τ_s G1(wo) / η² (transmission), G1 = 1 for smooth kinds.
+    The thin dielectric, from either side alike, mirrors wi about n with probability
+    R' = 2R / (1 + R), R = F(|cos θi|, η), and else passes straight on, wo = −wi; its weights
+    are ρ_s and τ_s.
     Plastics sample their specular lobe where u_lobe < P_spec (`_base_lobe`), else their base
     (cosine hemisphere). The smooth plastic's specular sample is a delta, of probability
     P_spec and weight ρ_s F(cos θi) / P_spec; its base sample has the base's density and
@@ -529,12 +594,12 @@ def _sample_direction(g, wi, u_lobe, u_dir):
     """The sampled ``(wo, m, wi·m, Fresnel, sel_r, base)`` for local ``wi`` (z mirrored by
     `_front`): the microfacet normal m (n for smooth kinds; for the rough plastic's base
     sample the half-vector of wi and wo, where its specular lobe's density is taken), the
-    `fresnel.dielectric` tuple at wi·m, whether wo is m's reflection, and whether it is a
-    plastic's base sample."""
+    `fresnel.dielectric` tuple at wi·m (a thin dielectric's `_thin_sheet`), whether wo is
+    m's reflection, and whether it is a plastic's base sample."""
     kind = g.kind
     is_rc, is_rd = (kind == ROUGHCONDUCTOR), (kind == ROUGHDIELECTRIC)
-    is_rp = kind == ROUGHPLASTIC
-    is_diel = is_rd | (kind == DIELECTRIC)
+    is_rp, is_thin = (kind == ROUGHPLASTIC), (kind == THINDIELECTRIC)
+    is_diel = is_rd | (kind == DIELECTRIC) | is_thin
     rough = is_rc | is_rd | is_rp
     alpha = jnp.where(rough, g.alpha, 1.0)
     base = (is_rp | (kind == PLASTIC)) & (u_lobe >= _if_plastic(_specular_probability, g, wi[2])[0])
@@ -546,7 +611,8 @@ def _sample_direction(g, wi, u_lobe, u_dir):
     half = microfacet.unit(*(a + b for a, b in zip(wi, wo_diffuse)))
     m = tuple(jnp.where(is_rp & base, h, c) for h, c in zip(half, m))
     dot_i = dot(wi, m)
-    fres = fresnel.dielectric(dot_i, g.eta)
+    fres = _thin_sheet(is_thin, dot_i,
+                       fresnel.dielectric(jnp.where(is_thin, jnp.abs(dot_i), dot_i), g.eta))
     f_d, cos_t, _, eta_ti = fres
     sel_r = ~is_diel | (u_lobe <= f_d)
     wo = tuple(jnp.where((kind == DIFFUSE) | base, cd,
@@ -554,6 +620,16 @@ def _sample_direction(g, wi, u_lobe, u_dir):
                                    mc * (dot_i * eta_ti + cos_t) - ic * eta_ti))
                for cd, mc, ic in zip(wo_diffuse, m, wi))
     return wo, m, dot_i, fres, sel_r, base
+
+
+def _thin_sheet(is_thin, cos_i, fres):
+    """The `fresnel.dielectric` tuple ``fres`` of an interface at |cos θi|, made that of a thin
+    sheet of it where ``is_thin``: the reflectance summed over the light bouncing between its
+    faces, R' = R + T²R (1 + R² + R⁴ + …) = 2R / (1 + R) (T = 1 − R), and no refraction
+    (η = 1, cos θt = −cos θi, so that refracting wi gives −wi)."""
+    f, cos_t, eta_it, eta_ti = fres
+    return (jnp.where(is_thin, f * (2.0 / (1.0 + f)), f), jnp.where(is_thin, -cos_i, cos_t),
+            jnp.where(is_thin, 1.0, eta_it), jnp.where(is_thin, 1.0, eta_ti))
 
 
 def _sample_scalars(g, wi, u_lobe, u_dir):
@@ -568,7 +644,7 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
     is_rp = kind == ROUGHPLASTIC
     is_plastic = is_rp | (kind == PLASTIC)
     is_cond = is_rc | (kind == CONDUCTOR)
-    is_diel = is_rd | (kind == DIELECTRIC)
+    is_diel = is_rd | (kind == DIELECTRIC) | (kind == THINDIELECTRIC)
     rough = is_rc | is_rd | is_rp
     alpha = jnp.where(rough, g.alpha, 1.0)
     dot_o = dot(wo, m)
@@ -594,7 +670,8 @@ def _sample_scalars(g, wi, u_lobe, u_dir):
     valid = jnp.where(is_rd, cos_i != 0.0,
                       is_diel | (cos_i > 0.0) & (is_cond & ~rough | (cos_o > 0.0)))
     valid = valid & (p > 0.0) & ((g1_o > 0.0) | is_plastic)
-    delta = (kind == CONDUCTOR) | (kind == DIELECTRIC) | ((kind == PLASTIC) & ~base)
+    delta = ((kind == CONDUCTOR) | (kind == DIELECTRIC) | (kind == THINDIELECTRIC)
+             | ((kind == PLASTIC) & ~base))
     return (jnp.stack([wo[0], wo[1], wo[2] * s]), w_lobe, w_base, jnp.where(valid, p, 0.0), valid,
             sel_r, dot_i, eta_ti, delta)
 

@@ -1,5 +1,6 @@
 """Per-pixel accumulation of path samples: running means, sums of squared deviations and
-sample counts (box pixel filter).
+sample counts (each sample belongs to one pixel: `camera.generate_rays` samples the pixel
+filter).
 
 A pixel keeps its n samples' mean x̄ and M2 = Σ(x_j − x̄)²; its per-sample variance is
 M2 / (n − 1), which the guided integrator combines iterations with. A launch's m samples of

@@ -4,7 +4,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .. import vecmath
+from .. import accel, vecmath
+from . import analytic
 
 
 class Surface(NamedTuple):
@@ -31,6 +32,36 @@ def surface_at(tris, hit) -> Surface:
     ng = vecmath.take(tris.ng, prim)
     ns = jax.lax.cond(tris.flat, lambda *_: ng, _shading_normal, tris, prim, b0, b1, b2, ng)
     return Surface(p=p, ng=ng, ns=ns, prim=prim, valid=valid)
+
+
+def closest_hit(arrays, o, d, tmax):
+    """The closest hit with ``0 < t < tmax`` of rays ``o``, unit ``d`` among the scene's
+    triangles (`accel.intersect`) and analytic shapes (`analytic.intersect`)."""
+    hit = accel.intersect(arrays.accel, o, d, tmax)
+    return hit if arrays.analytic is None else analytic.intersect(arrays.analytic, o, d, hit)
+
+
+def occluded(arrays, o, d, tmax):
+    """``bool [N]``: a triangle or an analytic shape is hit with ``0 < t < tmax``."""
+    blocked = accel.occluded(arrays.accel, o, d, tmax)
+    if arrays.analytic is None:
+        return blocked
+    return blocked | analytic.occluded(arrays.analytic, o, d, jnp.asarray(tmax, jnp.float32))
+
+
+def surface(arrays, hit, o, d) -> Surface:
+    """`surface_at` for `closest_hit`'s ``hit`` of rays ``o, d``, with the position and
+    normals (shading = geometric) of analytic shapes where they were hit."""
+    s = surface_at(arrays.tris, hit)
+    if arrays.analytic is None:
+        return s
+
+    def on_analytic(s):
+        p, n = analytic.surface(arrays.analytic, hit.prim, o, d, hit.t)
+        shape = hit.prim >= arrays.analytic.first
+        pick = lambda new, old: jnp.where(shape, new, old)
+        return s._replace(p=pick(p, s.p), ng=pick(n, s.ng), ns=pick(n, s.ns))
+    return jax.lax.cond(jnp.any(hit.prim >= arrays.analytic.first), on_analytic, lambda s: s, s)
 
 
 def _shading_normal(tris, prim, b0, b1, b2, ng):

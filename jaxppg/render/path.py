@@ -2,7 +2,8 @@
 
 A batch of N paths advances one bounce per iteration of a ``lax.while_loop`` until every path
 has ended. Per bounce: closest hit, emission (MIS-weighted against NEE with the power
-heuristic when NEE is on), next-event estimation with one shadow ray, direction sampling,
+heuristic when NEE is on), next-event estimation with one shadow ray (the only way to reach
+point, spot and directional lights: their samples have MIS weight 1), direction sampling,
 and Russian roulette from depth ``rr_depth`` on.
 
 Depth semantics are Mitsuba 3's: ``max_depth`` counts path segments, so 1 renders only
@@ -22,10 +23,10 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from .. import accel, vecmath
+from .. import vecmath
 from ..guiding import mixture, records
-from . import bsdf, lights
-from .geometry import offset_floor, shadow_ray, spawn, surface_at
+from . import bsdf, lights, texture
+from .geometry import closest_hit, occluded, offset_floor, shadow_ray, spawn, surface
 
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
 # (survival ≤ 0.99 per bounce: 0.99^4096 ≈ 1e-18).
@@ -88,7 +89,7 @@ def power_heuristic(pdf_a, pdf_b):
 
 def _emission(lt, tris, s, d):
     """Radiance ``[3, N]`` found along ``d``: the hit area light's, or the environment's."""
-    return jnp.where(s.valid, lights.hit_emission(lt, tris, s, d), lt.env_radiance[:, None])
+    return jnp.where(s.valid, lights.hit_emission(lt, tris, s, d), lights.env_emission(lt, d))
 
 
 def _found(seen, throughput, w_emit, emitted):
@@ -102,11 +103,12 @@ def _emission_weight(mis_weighted, bsdf_pdf, light_pdf):
     return jnp.where(mis_weighted, power_heuristic(bsdf_pdf, light_pdf), 1.0)
 
 
-def _light_weight(light_pdf, bsdf_pdf):
+def _light_weight(light_pdf, bsdf_pdf, delta):
     """w_MIS / p_light of a light sample: the power heuristic against the direction's
-    sampling density ``bsdf_pdf`` (0 where ``light_pdf`` is 0), one number per lane."""
+    sampling density ``bsdf_pdf``, or 1 for a ``delta`` light, which no sampled direction
+    reaches (0 where ``light_pdf`` is 0), one number per lane."""
     inv_pdf = jnp.where(light_pdf > 0, 1.0 / jnp.where(light_pdf > 0, light_pdf, 1.0), 0.0)
-    return power_heuristic(light_pdf, bsdf_pdf) * inv_pdf
+    return jnp.where(delta, 1.0, power_heuristic(light_pdf, bsdf_pdf)) * inv_pdf
 
 
 def _direct(visible, throughput, f, radiance, weight):
@@ -148,9 +150,9 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     d = state.direction
     floor = offset_floor(scene.accel.scene_scale)
     # Dead lanes (the tail of a compacted batch) get tmax = 0: no traversal.
-    hit = accel.intersect(scene.accel, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
+    hit = closest_hit(scene, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
     rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
-    s = vecmath.once(surface_at, tris, hit)
+    s = vecmath.once(surface, scene, hit, state.origin, d)
     keep = _keeps_records(settings, guide)
     nee_on = settings.nee if guide is None else (settings.nee & guide.nee_on)
 
@@ -160,8 +162,8 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     mis_weighted = jnp.zeros((n,), bool)
     w_emit = 1.0
     if settings.nee:
-        light_pdf = jnp.where(s.valid, lights.hit_emitter_pdf(lt, s, d, hit.t),
-                              lights.env_emitter_pdf(lt))
+        light_pdf = jnp.where(s.valid, lights.hit_emitter_pdf(lt, s, d, hit.t, scene.analytic),
+                              lights.env_emitter_pdf(lt, d))
         mis_weighted = ~state.prev_delta & nee_on
         # the per-lane weights in kernels of their own (vecmath.once): fused into the
         # colour sums below, XLA would compute them once per channel
@@ -176,10 +178,13 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     active = state.alive & s.valid & depth_ok
     frame, wi, mid = vecmath.once(_local_frame, tris, s, d)
     g = bsdf.gather(mats, mid)
+    if scene.textures is not None:
+        uv = texture.uv_at(tris.uv, s.prim, hit.b1, hit.b2)
+        g = texture.apply(scene.textures, g, uv, bsdf.textured_tint)
     leaf = None if guide is None else mixture.sdtree.leaf_index(guide.tree, s.p, guide.leaf_grid)[0]
 
     if settings.nee:
-        em = vecmath.once(lights.sample_emitter, lt, tris, s.p, u[0], u[1:3])
+        em = vecmath.once(lights.sample_emitter, lt, tris, s.p, u[0], u[1:3], scene.analytic)
         wo = vecmath.once(vecmath.to_local, em.direction, *frame)
         f, p_dir = bsdf.eval_pdf_at(g, wi, wo)
         if guide is not None:
@@ -187,11 +192,11 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
         shadow_origin, shadow_direction, tmax = shadow_ray(s.p, s.ng, em.direction, em.point,
                                                            em.distance, floor)
-        visible = usable & ~accel.occluded(scene.accel, shadow_origin, shadow_direction,
-                                           jnp.where(usable, tmax, 0.0))
+        visible = usable & ~occluded(scene, shadow_origin, shadow_direction,
+                                     jnp.where(usable, tmax, 0.0))
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
         direct = shared(_direct, visible, state.throughput, f, em.radiance,
-                        vecmath.once(_light_weight, em.pdf, p_dir))
+                        vecmath.once(_light_weight, em.pdf, p_dir, em.delta))
         radiance = radiance + direct
     else:
         direct = jnp.zeros_like(found)
@@ -301,8 +306,8 @@ def _past_emitters(scene, origin, direction):
 
     def step(carry):
         count, o, pending = carry
-        hit = accel.intersect(scene.accel, o, direction, jnp.where(pending, jnp.inf, 0.0))
-        s = surface_at(scene.tris, hit)
+        hit = closest_hit(scene, o, direction, jnp.where(pending, jnp.inf, 0.0))
+        s = surface(scene, hit, o, direction)
         pending = pending & s.valid & lights.is_emitter(scene.lights, scene.tris, s.prim)
         return count + 1, jnp.where(pending, spawn(s.p, s.ng, direction, floor), o), pending
 

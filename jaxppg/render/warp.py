@@ -11,7 +11,7 @@ from ..vecmath import sincos_2pi
 INV_PI = 1.0 / jnp.pi
 
 
-def _ring(z, turns):
+def ring(z, turns):
     """The unit vector with height ``z`` and azimuth ``2π · turns``."""
     r = jnp.sqrt(jnp.maximum(1.0 - z * z, 0.0))
     cos_phi, sin_phi = sincos_2pi(turns)
@@ -35,7 +35,7 @@ def cosine_hemisphere_pdf(v):
 
 def uniform_sphere(u):
     """z = 1 − 2u₀, φ = 2πu₁ (Archimedes): density 1 / 4π."""
-    return _ring(1.0 - 2.0 * u[0], u[1])
+    return ring(1.0 - 2.0 * u[0], u[1])
 
 
 def uniform_sphere_pdf(v):
@@ -45,7 +45,7 @@ def uniform_sphere_pdf(v):
 
 def uniform_hemisphere(u):
     """z = u₀, φ = 2πu₁: density 1 / 2π on z ≥ 0."""
-    return _ring(u[0], u[1])
+    return ring(u[0], u[1])
 
 
 def uniform_hemisphere_pdf(v):

@@ -2,47 +2,71 @@
 
 The supported subset, with Mitsuba 3's names, defaults and meaning:
 
-- shapes ``rectangle``, ``cube``, ``obj``, ``ply`` (``filename`` found by the scene's file
-  resolver, see `document`; ``face_normals``, ``flip_normals``, ``to_world``), a ``<bsdf>``
+- shapes ``rectangle``, ``cube``, ``obj``, ``ply``, ``serialized`` (``filename`` found by the
+  scene's file resolver, see `document`; ``shape_index``; ``face_normals``, ``flip_normals``,
+  ``flip_tex_coords``, ``to_world``), a ``<bsdf>``
   or ``<ref id>`` each (default: ``diffuse`` with reflectance 0.5, or a black one on an
   emitting shape, as in Mitsuba 3), optionally ``<emitter type="area">``;
 - BSDFs built by ``jaxppg.render.bsdf.make_material``;
-- ``<emitter type="constant">`` (``radiance``, default 1);
+- one environment, ``<emitter type="constant">`` (``radiance``, default 1) or ``envmap``
+  (``filename`` of a latitude-longitude image read by `images.read_image`, ``scale`` 1,
+  ``to_world`` a rotation, ``mis_compensation`` false), and any number of delta lights:
+  ``point`` (``intensity`` 1, ``position`` or ``to_world``), ``spot`` (``intensity`` 1,
+  ``to_world``, ``cutoff_angle`` 20°, ``beam_width`` 3/4 of the cutoff) and ``directional``
+  (``irradiance`` 1, ``direction`` or ``to_world``, emitting along its +z);
 - sensor ``perspective`` (``fov`` with ``fov_axis``, or ``focal_length``; ``near_clip``,
   ``far_clip``, ``to_world``; ``focus_distance``, ``shutter_open`` and ``shutter_close``,
   which Mitsuba's pinhole camera reads and does not use) with film ``hdrfilm`` (``width``
-  768, ``height`` 576, box ``rfilter``) and sampler ``independent`` (``sample_count`` 4);
+  768, ``height`` 576; ``rfilter`` ``box``, ``tent`` (``radius`` 1) or ``gaussian``
+  (``stddev`` 0.5, the default), see `jaxppg.render.camera.PixelFilter`) and sampler
+  ``independent`` (``sample_count`` 4);
 - integrators ``path`` (``max_depth`` −1, ``rr_depth`` 5, ``hide_emitters`` false) and
   ``guided_path`` (parameters kept as given).
 
 Anything else raises :class:`jaxppg.errors.SceneError` naming ``file:line: <element>``;
-harmless substitutions (a non-box pixel filter, another sampler) are warnings, one line per
-kind for the whole load. What the renderer cannot hold is refused the same way: a number
-beyond float32 (an integer parameter beyond 32 bits), a corrupt mesh file or one without
-faces, a vertex or the camera beyond ``shapes.WORLD_LIMIT``, a film beyond 2^31 − 1 pixels,
-and, as in Mitsuba 3, a sensor ``to_world`` that scales (it may only rotate, mirror and
-translate).
+harmless substitutions (a pixel filter with negative lobes, another sampler) are warnings,
+one line per kind for the whole load. What the renderer cannot hold is refused the same way:
+a number beyond float32 (an integer parameter beyond 32 bits), a corrupt mesh file or one
+without faces, a vertex or the camera beyond ``shapes.WORLD_LIMIT``, a film beyond 2^31 − 1
+pixels, and, as in Mitsuba 3, a sensor ``to_world`` that scales (it may only rotate, mirror
+and translate).
 """
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..render import analytic
 from ..render.bsdf import make_material
-from . import ply, shapes, transform
+from ..render.camera import PixelFilter
+from . import ply, serialized, shapes, transform
+from .textures import load_texture, read_image_parameter
 from .document import read_document
 from .xml import PROPERTY_TAGS, Context, Properties, parse_float
+
+
+ANALYTIC = ("sphere", "disk")
+# sRGB of the flat spectrum of value 1: the row sums of the XYZ → linear sRGB matrix
+# (IEC 61966-2-1), what Mitsuba 3's RGB variants give a uniform emitter spectrum
+UNIFORM_SPECTRUM_RGB = np.array([3.240479 - 1.537150 - 0.498535, -0.969256 + 1.875991 + 0.041556,
+                                 0.055648 - 0.204043 + 1.057311])
+# Mitsuba 3's reconstruction filters that jaxppg renders with the box
+NEGATIVE_LOBED_FILTERS = ("lanczos", "mitchell", "catmullrom")
+# mesh file readers by shape type (``serialized`` also takes a ``shape_index``)
+MESH_FILES = {"obj": shapes.read_obj, "ply": ply.read_ply, "serialized": serialized.read_serialized}
 
 
 @dataclass
 class CameraDescription:
     """Perspective camera: ``to_world`` maps camera space (+z forward, +y up, +x to the
-    image's left) to world space; ``fov_x_degrees`` is the horizontal field of view."""
+    image's left) to world space; ``fov_x_degrees`` is the horizontal field of view;
+    ``pixel_filter`` is the film's ``rfilter``."""
     to_world: np.ndarray
     fov_x_degrees: float
     width: int
     height: int
+    pixel_filter: PixelFilter
 
 
 @dataclass
@@ -52,13 +76,41 @@ class IntegratorDescription:
 
 
 @dataclass
+class DeltaLightDescription:
+    """A ``point``, ``spot`` or ``directional`` emitter: ``intensity`` [3] is the radiant
+    intensity I (point, spot) or the irradiance E (directional), float64 as given;
+    ``to_world`` [4, 4] places a point or spot light at its translation, aims a spot's cone
+    along its +z and a directional light's emission along its +z (`jaxppg.render.lights`
+    reads them as Mitsuba 3 does); ``cutoff_angle`` and ``beam_width`` in degrees, spot only."""
+    kind: str
+    intensity: np.ndarray
+    to_world: np.ndarray
+    cutoff_angle: float | None = None
+    beam_width: float | None = None
+
+
+@dataclass
+class EnvMapDescription:
+    """An ``envmap`` emitter: its image's linear ``pixels`` [H, W, C] float32 (C = 1 or 3, as
+    `images.read_image` gives them), ``scale``, ``to_world`` [4, 4] (a rotation, mirrored or
+    not) and ``mis_compensation``; `jaxppg.render.envmap` reads them as Mitsuba 3 does."""
+    pixels: np.ndarray
+    scale: float
+    to_world: np.ndarray
+    mis_compensation: bool = False
+
+
+@dataclass
 class SceneDescription:
     """World-space triangles ([T, 3] float32 each), materials, emitters (radiance as given,
-    float64: ``area_radiance`` [E, 3], ``env_radiance`` [3] or None), camera and settings.
+    float64: ``area_radiance`` [E, 3], ``delta_lights``, and at most one environment:
+    ``env_radiance`` [3] of a constant one or ``env_map``), camera and settings.
 
     The geometric normal of triangle i is ``normalize((p1 − p0) × (p2 − p0))`` (Mitsuba's
-    ``si.n``, ``flip_normals`` included); ``n0..n2`` are unit shading normals; an area
-    emitter emits along the +shading-normal side only.
+    ``si.n``, ``flip_normals`` included); ``n0..n2`` are unit shading normals; ``uv``
+    [T, 3, 2] the corners' texture coordinates; an area emitter emits along the
+    +shading-normal side only. ``analytic`` lists the spheres and disks as
+    ``(kind, to_world, flip_normals, material, emitter)`` (`render.analytic`).
     """
     path: str
     p0: np.ndarray
@@ -67,6 +119,7 @@ class SceneDescription:
     n0: np.ndarray
     n1: np.ndarray
     n2: np.ndarray
+    uv: np.ndarray
     material: np.ndarray
     emitter: np.ndarray
     bsdfs: list
@@ -75,6 +128,12 @@ class SceneDescription:
     camera: CameraDescription
     spp: int
     integrator: IntegratorDescription
+    delta_lights: list = field(default_factory=list)   # [DeltaLightDescription]
+    analytic: list = field(default_factory=list)
+    env_map: EnvMapDescription | None = None
+
+
+DELTA_LIGHTS = ("point", "spot", "directional")
 
 
 def load_description(path, **defaults) -> SceneDescription:
@@ -121,9 +180,11 @@ class _Loader:
         self.ids = {}
         self._collect_ids(self.root)
         self.materials = {}      # id(node) -> Material
+        self.textures = {}       # id(node) -> Texture
         self.building = set()
         self.bsdfs, self.bsdf_index = [], {}   # material list and id(node) -> index
         self.tris, self.material, self.emitter, self.area_radiance = [], [], [], []
+        self.analytic = []       # (kind, to_world, flip_normals, material, emitter)
 
     def error(self, node, message):
         return self.ctx.error(node, message)
@@ -145,21 +206,23 @@ class _Loader:
         if "type" in allowed and "type" not in node.attrs:
             raise self.error(node, "missing attribute \"type\"")
 
-    def _resolve(self, ref, expected="bsdf"):
+    def _resolve(self, ref, expected=("bsdf",)):
         self._check_attrs(ref, ("id", "name"))
         if "id" not in ref.attrs:
             raise self.error(ref, "missing attribute \"id\"")
         target = self.ids.get(ref.attrs["id"])
         if target is None:
             raise self.error(ref, f"reference to an undefined id \"{ref.attrs['id']}\"")
-        if target.tag != expected:
+        if target.tag not in expected:
             raise self.error(ref, f"id \"{ref.attrs['id']}\" is a {target.describe()} (at "
-                                  f"{target.where()}), expected a <{expected}>")
+                                  f"{target.where()}), expected a "
+                                  f"{' or '.join(f'<{e}>' for e in expected)}")
         return target
 
     def _unsupported_child(self, child):
         if child.tag == "texture":
-            return self.error(child, "textures are not supported (use an rgb or float value)")
+            return self.error(child, "a texture is supported only on a BSDF's colour parameters "
+                                     "(use an rgb or float value here)")
         return self.error(child, f"unsupported element <{child.tag}> here")
 
     # --- BSDFs --------------------------------------------------------------------------
@@ -172,24 +235,41 @@ class _Loader:
         self.building.add(key)
         self._check_attrs(node)
         props = Properties(node, self.ctx)
-        nested = []
+        nested, textures = [], {}
         for child in node.children:
             if child.tag in PROPERTY_TAGS:
                 continue
-            if child.tag == "bsdf":
-                nested.append(self._material(child))
-            elif child.tag == "ref":
-                nested.append(self._material(self._resolve(child)))
+            target = self._resolve(child, ("bsdf", "texture")) if child.tag == "ref" else child
+            if target.tag == "bsdf":
+                nested.append(self._material(target))
+            elif target.tag == "texture":
+                name = child.attrs.get("name")
+                if not name:
+                    raise self.error(child, "a texture parameter needs a \"name\" attribute")
+                if name in props or name in textures:
+                    raise self.error(child, f"parameter '{name}' is given twice")
+                textures[name] = (self._texture(target), child)
             else:
                 raise self._unsupported_child(child)
         try:
-            material = make_material(node.attrs["type"], props.raw(), nested)
+            material = make_material(node.attrs["type"],
+                                     {**props.raw(), **{k: t for k, (t, _) in textures.items()}},
+                                     nested)
         except ValueError as e:
-            where = next((props.line_of(n) for n in props.values if f"'{n}'" in str(e)), node)
+            places = {**{n: props.line_of(n) for n in props.values},
+                      **{n: child for n, (_, child) in textures.items()}}
+            where = next((at for n, at in places.items() if f"'{n}'" in str(e)), node)
             raise self.error(where, str(e)) from None
         self.building.discard(key)
         self.materials[key] = material
         return material
+
+    def _texture(self, node):
+        key = id(node)
+        if key not in self.textures:
+            self._check_attrs(node)
+            self.textures[key] = load_texture(node, self.ctx, self.resolver)
+        return self.textures[key]
 
     def _index(self, node, emitting=False):
         """Index into ``bsdfs`` of the material of ``node``. ``None`` is Mitsuba 3's default:
@@ -206,8 +286,13 @@ class _Loader:
 
     # --- shapes and emitters ------------------------------------------------------------
     def _radiance(self, node, props, name="radiance"):
+        """An emitter's colour: an ``<rgb>`` or ``<float>`` as given; a uniform ``<spectrum>``
+        of value v, as Mitsuba 3's RGB variants read it for an emitter, v · M_XYZ→sRGB (1, 1, 1)
+        (a flat spectrum is not white in sRGB, whose white point is D65)."""
         value = props.get(name, "spectrum", 1.0)
         rgb = np.broadcast_to(np.asarray(value, np.float64), (3,))
+        if name in props and props.line_of(name).tag == "spectrum":
+            rgb = rgb * UNIFORM_SPECTRUM_RGB
         if np.any(rgb < 0):
             raise self.error(props.line_of(name), f"'{name}' must not be negative, got {value}")
         return rgb
@@ -232,19 +317,78 @@ class _Loader:
             raise self.error(bsdf_nodes[1], "a shape takes at most one BSDF")
         if len(emitters) > 1:
             raise self.error(emitters[1], "a shape takes at most one emitter")
+        if kind in ANALYTIC:
+            shape = self._analytic(node, kind, props)
+            area = analytic.describe(*shape)[4]
+        else:
+            tris = self._triangles(node, kind, props)
+            area = tris.areas().sum()
+            if not len(tris) and not emitters:
+                self.ctx.warn(node, "the shape has no triangles")
+        emitter_index = -1
+        if emitters:
+            emitter_index = self._area_emitter(emitters[0], area)
+        bsdf = self._index(bsdf_nodes[0] if bsdf_nodes else None, emitting=bool(emitters))
+        if kind in ANALYTIC:
+            self.analytic.append(shape + (bsdf, emitter_index))
+            return
+        self.tris.append(tris)
+        self.material.append(np.full(len(tris), bsdf, np.int32))
+        self.emitter.append(np.full(len(tris), emitter_index, np.int32))
 
+    def _area_emitter(self, em, area):
+        """The index into ``area_radiance`` of the area emitter ``em`` of a shape of ``area``."""
+        self._check_attrs(em)
+        if em.attrs["type"] != "area":
+            raise self.error(em, f"unsupported emitter type '{em.attrs['type']}' inside a "
+                                 "shape (only 'area')")
+        for child in em.children:
+            if child.tag not in PROPERTY_TAGS:
+                raise self._unsupported_child(child)
+        em_props = Properties(em, self.ctx)
+        radiance = self._radiance(em, em_props)
+        em_props.check_unused()
+        if not area > 0:
+            raise self.error(em, "the emitting shape has zero area")
+        self.area_radiance.append(radiance)
+        return len(self.area_radiance) - 1
+
+    def _analytic(self, node, kind, props):
+        """``(kind, to_world, flip_normals)`` of a ``sphere`` (``center``, ``radius``) or ``disk``."""
         to_world = props.transform("to_world")
         flip = props.get("flip_normals", "bool", False)
-        face_normals = False
+        if kind == "sphere":
+            radius = props.get("radius", "float", 1.0)
+            center = props.get("center", "vector", (0.0, 0.0, 0.0))
+            to_world = to_world @ transform.translate(center) @ transform.scale((radius,) * 3)
+            stretch = np.linalg.svd(to_world[:3, :3], compute_uv=False)
+            if stretch.max() - stretch.min() > 1e-5 * stretch.max():
+                self.ctx.warn(node, "a sphere's to_world should not shear or scale non-uniformly; "
+                                    "its radius is that of its x axis, as in Mitsuba 3")
+        props.check_unused()
+        kind = analytic.SPHERE if kind == "sphere" else analytic.DISK
+        center, radius, normal, _, area = analytic.describe(kind, to_world, flip)
+        if not (np.all(np.abs(center) + radius <= shapes.WORLD_LIMIT) and area > 0
+                and np.all(np.isfinite(normal))):
+            raise self.error(node, "the shape's to_world makes it degenerate, non-finite or "
+                                   f"larger than ±{shapes.WORLD_LIMIT:g}")
+        return kind, to_world, flip
+
+    def _triangles(self, node, kind, props):
+        """The world-space `shapes.Triangles` of a mesh shape."""
+        to_world = props.transform("to_world")
+        flip = props.get("flip_normals", "bool", False)
+        face_normals = flip_uv = False
         if kind == "rectangle":
             mesh = shapes.rectangle()
         elif kind == "cube":
             mesh = shapes.cube()
             face_normals = props.get("face_normals", "bool", False)
-        elif kind in ("obj", "ply"):
+        elif kind in MESH_FILES:
             face_normals = props.get("face_normals", "bool", False)
-            if kind == "obj":
-                props.get("flip_tex_coords", "bool", True)   # no textures: no effect
+            if kind != "serialized":
+                flip_uv = props.get("flip_tex_coords", "bool", kind == "obj")
+            index = (props.get("shape_index", "int", 0),) if kind == "serialized" else ()
             filename = props.get("filename", "str")
             if filename is None:
                 raise self.error(node, "missing parameter 'filename'")
@@ -254,62 +398,117 @@ class _Loader:
                 raise self.error(where, f"mesh file \"{filename}\" not found (looked in "
                                         f"{self.resolver.describe()})")
             try:
-                mesh = (shapes.read_obj if kind == "obj" else ply.read_ply)(file)
+                mesh = MESH_FILES[kind](file, *index)
             except (OSError, ValueError) as e:
                 raise self.error(where, f"cannot read mesh file \"{file}\": {e}") from None
         else:
-            raise self.error(node, f"unsupported shape type '{kind}' "
-                                   "(supported: rectangle, cube, obj, ply)")
+            raise self.error(node, f"unsupported shape type '{kind}' (supported: rectangle, "
+                                   "cube, sphere, disk, obj, ply, serialized)")
         props.check_unused()
         try:
             tris, dropped = shapes.world_triangles(mesh, to_world, face_normals=face_normals,
-                                                   flip_normals=flip)
+                                                   flip_tex_coords=flip_uv, flip_normals=flip)
         except ValueError as e:
             raise self.error(node, str(e)) from None
         if dropped:
             self.ctx.warn(node, f"dropped {dropped} degenerate triangle(s) of "
                                 f"{len(tris) + dropped}", kind="dropped degenerate triangles")
-        if not len(tris) and not emitters:
-            self.ctx.warn(node, "the shape has no triangles")
-
-        emitter_index = -1
-        if emitters:
-            em = emitters[0]
-            self._check_attrs(em)
-            if em.attrs["type"] != "area":
-                raise self.error(em, f"unsupported emitter type '{em.attrs['type']}' inside a "
-                                     "shape (only 'area')")
-            for child in em.children:
-                if child.tag not in PROPERTY_TAGS:
-                    raise self._unsupported_child(child)
-            em_props = Properties(em, self.ctx)
-            radiance = self._radiance(em, em_props)
-            em_props.check_unused()
-            if tris.areas().sum() <= 0:
-                raise self.error(em, "the emitting shape has zero area")
-            emitter_index = len(self.area_radiance)
-            self.area_radiance.append(radiance)
-
-        bsdf = self._index(bsdf_nodes[0] if bsdf_nodes else None, emitting=bool(emitters))
-        self.tris.append(tris)
-        self.material.append(np.full(len(tris), bsdf, np.int32))
-        self.emitter.append(np.full(len(tris), emitter_index, np.int32))
+        return tris
 
     def _environment(self, node):
+        """``(radiance [3], None)`` of a ``constant`` emitter, ``(None, EnvMapDescription)`` of
+        an ``envmap``."""
         self._check_attrs(node)
         kind = node.attrs["type"]
         if kind == "area":
             raise self.error(node, "an area emitter must be nested inside a <shape>")
-        if kind != "constant":
+        if kind not in ("constant", "envmap"):
             raise self.error(node, f"unsupported emitter type '{kind}' (supported: area "
-                                   "inside a shape, constant)")
+                                   "inside a shape, constant, envmap, point, spot, directional)")
         for child in node.children:
             if child.tag not in PROPERTY_TAGS:
                 raise self._unsupported_child(child)
         props = Properties(node, self.ctx)
-        radiance = self._radiance(node, props)
+        if kind == "constant":
+            env = self._radiance(node, props), None
+        else:
+            env = None, self._envmap(props)
         props.check_unused()
-        return radiance
+        return env
+
+    def _envmap(self, props):
+        """An ``envmap``'s parameters, with Mitsuba 3's defaults. Its ``to_world`` may only
+        rotate and mirror (Mitsuba 3 would look scaled directions up unnormalised), and
+        ``scale`` and the image's values must not be negative."""
+        scale = props.get("scale", "float", 1.0)
+        if scale < 0:
+            raise self.error(props.line_of("scale"), f"'scale' must not be negative, got {scale}")
+        to_world = props.transform("to_world")
+        if not transform.orthonormality_error(to_world) <= 1e-3:
+            raise self.error(props.line_of("to_world"), "the envmap's to_world scales, shears or "
+                                                        "is singular; it may only rotate and mirror")
+        mis_compensation = props.get("mis_compensation", "bool", False)
+        pixels = read_image_parameter(props, self.ctx, self.resolver)
+        if np.any(pixels < 0):
+            raise self.error(props.line_of("filename"), "the envmap's image holds negative values")
+        return EnvMapDescription(pixels, scale, to_world, mis_compensation)
+
+    def _delta_light(self, node):
+        """A top-level ``point``, ``spot`` or ``directional`` emitter, with Mitsuba 3's
+        parameters, defaults and checks (``position``/``direction`` exclude ``to_world``)."""
+        self._check_attrs(node)
+        kind = node.attrs["type"]
+        props = Properties(node, self.ctx)
+        for child in node.children:
+            if kind == "spot" and child.attrs.get("name") == "texture":
+                raise self.error(child, "a spot light's projected 'texture' is not supported "
+                                        "(give its colour by 'intensity')")
+            if child.tag not in PROPERTY_TAGS:
+                raise self._unsupported_child(child)
+        intensity = self._radiance(node, props, "irradiance" if kind == "directional" else "intensity")
+        placement = {"point": "position", "directional": "direction"}.get(kind)
+        if placement in props and "to_world" in props:
+            raise self.error(props.line_of(placement), f"give either '{placement}' or "
+                                                       "'to_world', not both")
+        to_world = props.transform("to_world")
+        cutoff = beam = None
+        if placement in props:
+            where = props.line_of(placement)
+            value = np.asarray(props.get(placement, "vector"), np.float64)
+            if kind == "point":
+                to_world = transform.translate(value)
+            elif not np.any(value):
+                raise self.error(where, "'direction' must not be zero")
+            else:
+                to_world = transform.look_at((0.0, 0.0, 0.0), value)
+        if kind == "directional":
+            length = float(np.linalg.norm(to_world[:3, 2]))
+            if not length > 0:
+                raise self.error(props.line_of("to_world"), "the directional emitter's to_world "
+                                                            "maps its direction +z to zero")
+            if abs(length - 1) > 1e-4:
+                self.ctx.warn(props.line_of("to_world"), f"the directional emitter's to_world "
+                              f"scales its direction +z to length {length:.6g}; jaxppg uses the "
+                              "unit direction, Mitsuba 3 the scaled vector (which scales the "
+                              "light some BSDFs reflect)", kind="directional emitters scaled")
+        elif not np.all(np.abs(to_world[:3, 3]) <= shapes.WORLD_LIMIT):
+            raise self.error(props.line_of(placement if placement in props else "to_world"),
+                             f"the {kind} light lies beyond ±{shapes.WORLD_LIMIT:g}")
+        if kind == "spot":
+            cutoff = props.get("cutoff_angle", "float", 20.0)
+            if not 0 < cutoff <= 180:
+                raise self.error(props.line_of("cutoff_angle"), "'cutoff_angle' must be in "
+                                                                f"(0, 180] degrees, got {cutoff}")
+            beam = props.get("beam_width", "float", cutoff * 3 / 4)
+            if not 0 <= beam <= cutoff:
+                raise self.error(props.line_of("beam_width"), "'beam_width' must be in [0, "
+                                 f"cutoff_angle = {cutoff}] degrees, got {beam}")
+            linear = to_world[:3, :3] / max(np.abs(to_world[:3, :3]).max(), np.finfo(np.float64).tiny)
+            if not abs(np.linalg.det(linear)) > 1e-9:
+                raise self.error(props.line_of("to_world"), "the spot light's to_world is "
+                                                            "singular: its cone has no direction")
+        props.check_unused()
+        return DeltaLightDescription(kind, intensity, to_world, cutoff, beam)
 
     # --- sensor, film, sampler, integrator -------------------------------------------------
     def _children(self, node, allowed):
@@ -325,10 +524,9 @@ class _Loader:
         return found
 
     def _film(self, node):
+        """``(width, height, PixelFilter)`` of the sensor's film."""
         if node is None:
-            self.ctx.warn(self.sensor_node, "no <film>: hdrfilm 768×576 with Mitsuba's default "
-                                            "gaussian rfilter, which is replaced by a box filter")
-            return 768, 576
+            return 768, 576, self._rfilter(None)
         self._check_attrs(node)
         if node.attrs["type"] != "hdrfilm":
             raise self.error(node, f"unsupported film type '{node.attrs['type']}' (only hdrfilm)")
@@ -345,17 +543,33 @@ class _Loader:
         for name in ("pixel_format", "component_format", "file_format"):
             props.get(name, "str")   # output is always RGB float32 EXR
         props.check_unused()
-        rfilter = self._children(node, {"rfilter"}).get("rfilter")
-        if rfilter is None:
-            self.ctx.warn(node, "no <rfilter>: Mitsuba's default is gaussian; a box filter is used")
-        else:
-            self._check_attrs(rfilter)
-            if rfilter.attrs["type"] == "box":
-                Properties(rfilter, self.ctx).check_unused()
-            else:
-                self.ctx.warn(rfilter, f"rfilter '{rfilter.attrs['type']}' is not supported; "
-                                       "a box filter is used")
-        return size[0], size[1]
+        return size[0], size[1], self._rfilter(self._children(node, {"rfilter"}).get("rfilter"))
+
+    def _rfilter(self, node):
+        """The `PixelFilter` of an ``<rfilter>``; without one Mitsuba's default, the gaussian
+        of stddev 0.5. As in Mitsuba 3, a filter of radius ½ is the box."""
+        if node is None:
+            return PixelFilter("gaussian", 4 * 0.5)
+        self._check_attrs(node)
+        kind = node.attrs["type"]
+        if kind in NEGATIVE_LOBED_FILTERS:
+            self.ctx.warn(node, f"rfilter '{kind}' has negative lobes, which jaxppg's pixel "
+                                "filter sampling cannot draw; a box filter is used")
+            return PixelFilter()
+        if kind not in ("box", "tent", "gaussian"):
+            raise self.error(node, f"unsupported rfilter type '{kind}' (box, tent, gaussian; "
+                                   f"{', '.join(NEGATIVE_LOBED_FILTERS)} become a box)")
+        self._children(node, set())
+        props = Properties(node, self.ctx)
+        radius = 0.5
+        if kind != "box":
+            name, default = ("radius", 1.0) if kind == "tent" else ("stddev", 0.5)
+            value = props.get(name, "float", default)
+            if not value > 0:
+                raise self.error(props.line_of(name), f"'{name}' must be positive")
+            radius = value if kind == "tent" else 4 * value
+        props.check_unused()
+        return PixelFilter() if radius == 0.5 else PixelFilter(kind, radius)
 
     def _sampler(self, node):
         if node is None:
@@ -374,13 +588,12 @@ class _Loader:
         return spp
 
     def _sensor(self, node):
-        self.sensor_node = node
         self._check_attrs(node)
         if node.attrs["type"] != "perspective":
             raise self.error(node, f"unsupported sensor type '{node.attrs['type']}' "
                                    "(only perspective)")
         children = self._children(node, {"film", "sampler"})
-        width, height = self._film(children.get("film"))
+        width, height, pixel_filter = self._film(children.get("film"))
         spp = self._sampler(children.get("sampler"))
         props = Properties(node, self.ctx)
         to_world = props.transform("to_world")
@@ -403,7 +616,7 @@ class _Loader:
                                    f"{shutter[0]}, {shutter[1]}")
         props.check_unused()
         camera = CameraDescription(to_world, horizontal_fov(fov, axis, width / height),
-                                   width, height)
+                                   width, height, pixel_filter)
         return camera, spp
 
     def _field_of_view(self, props):
@@ -455,7 +668,7 @@ class _Loader:
 
     # --- the scene ----------------------------------------------------------------------
     def load(self):
-        sensors, integrators, env = [], [], None
+        sensors, integrators, env, delta_lights = [], [], None, []
         for node in self.root.children:
             tag = node.tag
             if tag == "default":
@@ -464,11 +677,15 @@ class _Loader:
                 self._shape(node)
             elif tag == "bsdf":
                 self._material(node)    # validated even when unused, as Mitsuba does
+            elif tag == "texture":
+                self._texture(node)
+            elif tag == "emitter" and node.attrs.get("type") in DELTA_LIGHTS:
+                delta_lights.append(self._delta_light(node))
             elif tag == "emitter":
-                radiance = self._environment(node)
+                found = self._environment(node)
                 if env is not None:
                     raise self.error(node, "only one environment emitter per scene")
-                env = radiance
+                env = found
             elif tag == "sensor":
                 sensors.append(node)
             elif tag == "integrator":
@@ -486,6 +703,8 @@ class _Loader:
         camera, spp = self._sensor(sensors[0])
         integrator = self._integrator(integrators[0] if integrators else None)
 
+        env_radiance, env_map = env or (None, None)
+
         def cat(name):
             parts = [getattr(t, name) for t in self.tris]
             return (np.concatenate(parts) if parts else np.zeros((0, 3))).astype(np.float32)
@@ -493,9 +712,10 @@ class _Loader:
         return SceneDescription(
             path=self.path,
             p0=cat("p0"), p1=cat("p1"), p2=cat("p2"), n0=cat("n0"), n1=cat("n1"), n2=cat("n2"),
+            uv=np.concatenate([t.uv for t in self.tris] or [np.zeros((0, 3, 2))]).astype(np.float32),
             material=np.concatenate(self.material) if self.material else np.zeros(0, np.int32),
             emitter=np.concatenate(self.emitter) if self.emitter else np.zeros(0, np.int32),
             bsdfs=self.bsdfs,
             area_radiance=np.array(self.area_radiance, np.float64).reshape(-1, 3),
-            env_radiance=None if env is None else np.asarray(env, np.float64),
-            camera=camera, spp=spp, integrator=integrator)
+            env_radiance=env_radiance, camera=camera, spp=spp, integrator=integrator,
+            delta_lights=delta_lights, analytic=self.analytic, env_map=env_map)

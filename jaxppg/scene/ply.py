@@ -128,7 +128,8 @@ def _ply_element(body, pos, order, count, properties):
 def read_ply(filename) -> Mesh:
     """A PLY file (ASCII or binary) with Mitsuba 3's vertex semantics, vertices in file order.
 
-    ``x, y, z`` and, when all three are given, ``nx, ny, nz`` of element ``vertex``; the
+    ``x, y, z``, when all three are given ``nx, ny, nz``, and texture coordinates ``u, v``
+    (or ``texture_u, texture_v``, or ``s, t``) of element ``vertex``; the
     ``vertex_indices`` (or ``vertex_index``) lists of element ``face``, all of one size,
     polygons split as fans. Other elements are read past. Raises ``ValueError`` for a
     malformed or truncated file, trailing content (as Mitsuba 3 does) and what
@@ -156,12 +157,15 @@ def read_ply(filename) -> Mesh:
     positions = np.stack([vertex[c] for c in "xyz"], axis=1)
     normals = (np.stack([vertex[c] for c in ("nx", "ny", "nz")], axis=1)
                if {"nx", "ny", "nz"} <= set(vertex) else None)
+    texcoords = next((np.stack([vertex[u], vertex[v]], axis=1) for u, v in
+                      (("u", "v"), ("texture_u", "texture_v"), ("s", "t"))
+                      if {u, v} <= set(vertex)), None)
     polygons = face.get("vertex_indices", face.get("vertex_index"))
     if "face" in read and polygons is None:
         raise ValueError("the PLY face element has no vertex_indices list")
     if polygons is None or not len(polygons):
-        return validate(Mesh(positions, np.zeros((0, 3)), normals))
+        return validate(Mesh(positions, np.zeros((0, 3)), normals, texcoords))
     if polygons.ndim != 2 or polygons.shape[1] < 3:
         raise ValueError("PLY faces need lists of at least 3 vertex indices")
     fans = [polygons[:, [0, j, j + 1]] for j in range(1, polygons.shape[1] - 1)]
-    return validate(Mesh(positions, np.stack(fans, axis=1).reshape(-1, 3), normals))
+    return validate(Mesh(positions, np.stack(fans, axis=1).reshape(-1, 3), normals, texcoords))

@@ -22,22 +22,26 @@ MIN_DOUBLE_AREA = 1e-30
 
 @dataclass
 class Mesh:
-    """Object-space mesh: ``positions`` [V, 3], ``faces`` [F, 3] and optional ``normals`` [V, 3]."""
+    """Object-space mesh: ``positions`` [V, 3], ``faces`` [F, 3], optional ``normals`` [V, 3]
+    and ``texcoords`` [V, 2]."""
     positions: np.ndarray
     faces: np.ndarray
     normals: np.ndarray | None = None
+    texcoords: np.ndarray | None = None
 
 
 @dataclass
 class Triangles:
     """World-space triangles: vertices ``p0, p1, p2`` and unit shading normals ``n0, n1, n2``
-    (each [T, 3] float64). The geometric normal is ``normalize((p1 − p0) × (p2 − p0))``."""
+    (each [T, 3] float64), and the uv of each corner, ``uv`` [T, 3, 2]. The geometric normal
+    is ``normalize((p1 − p0) × (p2 − p0))``."""
     p0: np.ndarray
     p1: np.ndarray
     p2: np.ndarray
     n0: np.ndarray
     n1: np.ndarray
     n2: np.ndarray
+    uv: np.ndarray
 
     def __len__(self):
         return len(self.p0)
@@ -47,24 +51,32 @@ class Triangles:
 
 
 def rectangle() -> Mesh:
+    """[-1, 1]² at z = 0, normal +z, uv = ((x + 1) / 2, (y + 1) / 2) as Mitsuba's."""
     p = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)
-    return Mesh(p, np.array([[0, 1, 2], [0, 2, 3]]), np.tile([0.0, 0.0, 1.0], (4, 1)))
+    return Mesh(p, np.array([[0, 1, 2], [0, 2, 3]]), np.tile([0.0, 0.0, 1.0], (4, 1)),
+                0.5 * (p[:, :2] + 1.0))
+
+
+# Mitsuba 3's cube: each face's outward normal and four corners in its order, which fixes
+# the face's uv square (its corners get uv (0, 1), (1, 1), (1, 0), (0, 0)) and its triangles
+# (0 1 2) and (3 0 2).
+_CUBE_FACES = (((0, -1, 0), ((1, -1, -1), (1, -1, 1), (-1, -1, 1), (-1, -1, -1))),
+               ((0, 1, 0), ((1, 1, -1), (-1, 1, -1), (-1, 1, 1), (1, 1, 1))),
+               ((1, 0, 0), ((1, -1, -1), (1, 1, -1), (1, 1, 1), (1, -1, 1))),
+               ((0, 0, 1), ((1, -1, 1), (1, 1, 1), (-1, 1, 1), (-1, -1, 1))),
+               ((-1, 0, 0), ((-1, -1, 1), (-1, 1, 1), (-1, 1, -1), (-1, -1, -1))),
+               ((0, 0, -1), ((1, 1, -1), (1, -1, -1), (-1, -1, -1), (-1, 1, -1))))
 
 
 def cube() -> Mesh:
-    """Six quads, four vertices each, counter-clockwise seen from outside."""
-    positions, normals, faces = [], [], []
-    for axis in range(3):
-        for sign in (-1.0, 1.0):
-            n = np.zeros(3)
-            n[axis] = sign
-            u, v = np.zeros(3), np.zeros(3)
-            u[(axis + 1) % 3], v[(axis + 2) % 3] = 1.0, sign   # u × v = n
-            base = len(positions)
-            positions += [n - u - v, n + u - v, n + u + v, n - u + v]
-            normals += [n] * 4
-            faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
-    return Mesh(np.array(positions), np.array(faces), np.array(normals))
+    """[-1, 1]³ as Mitsuba 3 builds it: six faces of four vertices, counter-clockwise seen
+    from outside, with flat outward normals and a uv square per face."""
+    positions = np.array([c for _, corners in _CUBE_FACES for c in corners], np.float64)
+    normals = np.repeat(np.array([n for n, _ in _CUBE_FACES], np.float64), 4, axis=0)
+    faces = np.array([[4 * f + a, 4 * f + b, 4 * f + c] for f in range(6)
+                      for a, b, c in ((0, 1, 2), (3, 0, 2))])
+    texcoords = np.tile([[0.0, 1.0], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0]], (6, 1))
+    return Mesh(positions, faces, normals, texcoords)
 
 
 def _fan(polygon):
@@ -79,7 +91,7 @@ def read_obj(filename) -> Mesh:
     of first use; polygons are fans; ``vn`` normals are kept when the faces reference them.
     Raises ``ValueError`` on malformed lines, bad indices and what :func:`validate` refuses.
     """
-    v, vn, nvt = [], [], 0
+    v, vn, vt = [], [], []
     keys, faces = {}, []
     with open(filename, "r", encoding="utf-8", errors="replace") as f:
         for number, line in enumerate(f, 1):
@@ -96,13 +108,15 @@ def read_obj(filename) -> Mesh:
                     if len(vn[-1]) != 3:
                         raise ValueError
                 elif tokens[0] == "vt":
-                    nvt += 1
+                    vt.append([float(t) for t in tokens[1:3]])
+                    if len(vt[-1]) != 2:
+                        raise ValueError
                 elif tokens[0] == "f":
                     polygon = []
                     for token in tokens[1:]:
                         parts = (token.split("/") + ["", ""])[:3]
                         key = []
-                        for part, count in zip(parts, (len(v), nvt, len(vn))):
+                        for part, count in zip(parts, (len(v), len(vt), len(vn))):
                             i = int(part) if part else 0
                             i = count + 1 + i if i < 0 else i
                             if part and not 1 <= i <= count:
@@ -122,11 +136,15 @@ def read_obj(filename) -> Mesh:
     positions = np.array(v, np.float64).reshape(-1, 3)
     order = list(keys)
     vertex_positions = positions[[k[0] - 1 for k in order]].reshape(-1, 3)
-    normals = None
+    normals = texcoords = None
     if vn:
         table = np.vstack([np.zeros((1, 3)), np.array(vn, np.float64)])
         normals = table[[k[2] for k in order]]   # a vertex without vn gets 0 (face normal)
-    return validate(Mesh(vertex_positions, np.array(faces, np.int64).reshape(-1, 3), normals))
+    if any(k[1] for k in order):
+        table = np.vstack([np.zeros((1, 2)), np.array(vt, np.float64).reshape(-1, 2)])
+        texcoords = table[[k[1] for k in order]]   # a vertex without vt gets (0, 0)
+    return validate(Mesh(vertex_positions, np.array(faces, np.int64).reshape(-1, 3), normals,
+                         texcoords))
 
 
 def validate(mesh: Mesh) -> Mesh:
@@ -143,7 +161,9 @@ def validate(mesh: Mesh) -> Mesh:
     if bad.any():
         raise ValueError(f"{int(bad.sum())} vertex position(s) are NaN, Inf or beyond "
                          "float32's range")
-    return Mesh(mesh.positions, faces.astype(np.int64), mesh.normals)
+    if mesh.texcoords is not None and not np.all(np.isfinite(mesh.texcoords)):
+        raise ValueError("texture coordinates are NaN or infinite")
+    return Mesh(mesh.positions, faces.astype(np.int64), mesh.normals, mesh.texcoords)
 
 
 def _unit_angle(a, b):
@@ -175,7 +195,8 @@ def smooth_normals(positions, faces):
     return _normalize_rows(acc)
 
 
-def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=False):
+def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=False,
+                    flip_tex_coords=False):
     """The mesh's triangles in world space, degenerate ones removed.
 
     Shading normals: the face normal when ``face_normals``; else the mesh's normals through
@@ -183,7 +204,10 @@ def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=Fa
     missing or zero shading normal falls back to the face normal. As in Mitsuba 3 (the
     ``rectangle`` included), a mirroring ``to_world`` turns the geometric normal but not the
     shading normals. ``flip_normals`` reverses the winding and negates the shading normals
-    (Mitsuba flips both ``si.n`` and ``si.sh_frame.n``). A triangle is degenerate when twice
+    (Mitsuba flips both ``si.n`` and ``si.sh_frame.n``), its corners' uvs turning with them.
+    Corner uvs are the mesh's texcoords, v ↦ 1 − v with ``flip_tex_coords``; without
+    texcoords, (0, 0), (1, 0), (0, 1), so that a hit's uv is its barycentrics (b1, b2), as in
+    Mitsuba 3. A triangle is degenerate when twice
     its area is ≤ 1e-8 · (longest edge)² or ≤ `MIN_DOUBLE_AREA`, evaluated on the
     float32-rounded vertices.
 
@@ -215,8 +239,16 @@ def world_triangles(mesh: Mesh, to_world, *, face_normals=False, flip_normals=Fa
 
     edge2 = np.max([np.sum((p[(k + 1) % 3] - p[k]) ** 2, axis=1) for k in range(3)], axis=0)
     keep = np.linalg.norm(cross, axis=1) > np.maximum(1e-8 * edge2, MIN_DOUBLE_AREA)
+    if mesh.texcoords is None:
+        uv = np.broadcast_to([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], (len(faces), 3, 2))
+    else:
+        texcoords = np.asarray(mesh.texcoords, np.float64).copy()
+        if flip_tex_coords:
+            texcoords[:, 1] = 1.0 - texcoords[:, 1]
+        uv = texcoords[faces]
     if flip_normals:
         p[1], p[2], n[1], n[2] = p[2], p[1], n[2], n[1]
         n = [-x for x in n]
-    tris = Triangles(*(x[keep] for x in p), *(x[keep] for x in n))
+        uv = uv[:, [0, 2, 1]]
+    tris = Triangles(*(x[keep] for x in p), *(x[keep] for x in n), uv[keep])
     return tris, int(len(faces) - keep.sum())

@@ -149,7 +149,8 @@ def file_version(root: Node, ctx) -> tuple:
     if version is None:
         raise ctx.error(root, "missing version attribute (expected version=\"3.x.y\")")
     match = _VERSION.fullmatch(version)
-    if not match or int(match[1]) > 3:
+    # a part of more than 9 digits is out of range (and too long for int() to be cheap)
+    if not match or any(len(part or "") > 9 for part in match.groups()) or int(match[1]) > 3:
         raise ctx.error(root, f"unsupported scene version \"{version}\" (expected a Mitsuba "
                               "version from 0.x.y to 3.x.y)")
     return tuple(int(part or 0) for part in match.groups())
@@ -330,7 +331,7 @@ class Properties:
     """
 
     _TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,),
-              "spectrum": (int, float, tuple)}
+              "spectrum": (int, float, tuple), "vector": (tuple,)}
 
     def __init__(self, node: Node, ctx: Context):
         self.node, self.ctx = node, ctx
@@ -350,14 +351,15 @@ class Properties:
         return name in self.values
 
     def get(self, name, kind, default=None):
-        """The value of ``name`` checked to be of ``kind`` (int/float/bool/str/spectrum); an
-        int must fit 32 bits."""
+        """The value of ``name`` checked to be of ``kind`` (int/float/bool/str/spectrum, or
+        vector: a ``<point>`` or ``<vector>``); an int must fit 32 bits."""
         if name not in self.values:
             return default
         self.used.add(name)
         value, child = self.values[name]
         types = self._TYPES[kind]
-        if isinstance(value, bool) and bool not in types or not isinstance(value, types):
+        if (isinstance(value, bool) and bool not in types or not isinstance(value, types)
+                or kind == "vector" and child.tag not in ("point", "vector")):
             raise self.ctx.error(child, f"parameter '{name}' has the wrong type "
                                         f"(expected {kind}, got <{child.tag}>)")
         if kind == "int" and not INT32_RANGE[0] <= value < INT32_RANGE[1]:
