@@ -10,8 +10,8 @@ jaxppg supports:
   with vertex normals or ``face_normals``), each under a random chain of ``translate``,
   ``rotate`` about an arbitrary axis, non-uniform and mirroring ``scale``, ``matrix`` and
   ``lookat``, sometimes ``flip_normals``; and, drawn from a second random stream (on which
-  the rest of a seed's scene does not depend), zero to two analytic ``sphere``\ s
-  (sometimes mirrored) and ``disk``\ s;
+  the rest of a seed's scene does not depend), zero to two analytic spheres
+  (sometimes mirrored) and disks;
 - ``checkerboard`` and ``bitmap`` textures (random PNGs, every wrap mode, both filters) on
   some diffuse reflectances (second stream);
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``

@@ -164,6 +164,7 @@ def test_scenes_share_a_program_and_a_released_scene_is_an_error():
         embree.closest_prim(stale, o, d, jnp.full(1, jnp.inf)).block_until_ready()
 
 
+@pytest.mark.slow
 def test_cli_accel_option(tmp_path, capsys):
     out, stats = tmp_path / "box.exr", tmp_path / "s.json"
     assert cli.main(["render", "--spp", "2", "--set", "res=16", "--set", "accel=embree",

@@ -110,6 +110,7 @@ def _compile_seconds(tmp_path, *args):
     return json.loads((tmp_path / "out" / "r.json").read_text())["compile_seconds"]
 
 
+@pytest.mark.slow
 def test_signals_write_the_partial_render(tmp_path):
     """A real SIGINT, then a real SIGTERM, to a 4096-spp ppg render (~40 s of rendering here)
     a few seconds into its rendering: each process ends within seconds, exits 130 / 143, and

@@ -1056,7 +1056,8 @@ def test_files_before_version_2_are_upgraded_as_in_mitsuba(tmp_path, mi):
 def test_version_2_files_are_read_as_they_are_as_in_mitsuba(tmp_path, mi):
     path = scene_file(tmp_path / "two.xml", OLD_SCENE.format(**dict(zip(OLD_NAMES, OLD_NAMES))),
                       version="2.0.0")
-    with pytest.raises(RuntimeError, match="maxDepth"):
+    # Mitsuba 3 builds plugins in parallel: the first old name it reports varies
+    with pytest.raises(RuntimeError, match="|".join(OLD_NAMES)):
         mi.load_file(str(path))
     expect_error(path, "faceNormals", "unsupported parameter 'faceNormals'")
     renamed = scene_file(tmp_path / "two.xml",

@@ -67,8 +67,8 @@ class Textures(NamedTuple):
 
 
 def pack(materials) -> Textures | None:
-    """The device table of the textures used by ``materials`` (host `bsdf.Material`\\ s, whose
-    ``textures`` map slot names to `Texture`\\ s), or None when none is textured."""
+    """The device table of the textures used by ``materials`` (host `bsdf.Material` objects,
+    whose ``textures`` pair slot names with textures), or None when none is textured."""
     textures, slots = [], np.full((len(SLOTS), len(materials)), -1, np.int32)
     for m, material in enumerate(materials):
         for name, texture in material.textures:
