@@ -9,6 +9,7 @@ from .accel import resolve as resolve_accelerator
 from .errors import JaxppgError
 from .guiding import parameters
 from .guiding.integrator import KICKSTART_SPP, render_ppg
+from .render import devices as mesh_ops
 from .render.driver import NEE_MODES, render_path
 from .render.scene import Scene, build_scene
 from .scene import load_description
@@ -46,7 +47,7 @@ def _is_integer(value):
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
-def check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params):
+def check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params, devices=None):
     """Raise a `JaxppgError` naming the first argument of `render` that is unusable."""
     if not isinstance(scene, Scene):
         hint = " (load it with jaxppg.load_scene first)" if isinstance(scene, (str, Path)) else ""
@@ -68,10 +69,11 @@ def check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, p
         raise JaxppgError(f"preset={preset!r}: choose one of {', '.join(parameters.PRESETS)}")
     if params is not None and not isinstance(params, dict):
         raise JaxppgError(f"params={params!r}: expected a dict of reference-named parameters")
+    mesh_ops.check_devices(devices)
 
 
 def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed=0,
-           preset=None, params=None, progress=None, stop=None):
+           preset=None, params=None, progress=None, stop=None, devices=None):
     """Render ``scene``; returns ``(image [H, W, 3] float32 numpy array, stats dict)``.
 
     ``spp`` samples per pixel, or a time budget in ``seconds``; with neither, the scene's
@@ -83,9 +85,11 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
     a terminal. ``stop``: an `interrupt.Stop`; once it is set (e.g. from a signal handler or
     another thread), the render ends with what it has rendered and the stats say
     ``"partial": true`` (`interrupt.NothingRendered` if that is nothing). Non-finite samples
-    (set to 0) are reported by a `RuntimeWarning` with their count and share.
+    (set to 0) are reported by a `RuntimeWarning` with their count and share. ``devices``:
+    how many local devices (of each process) share the render, default all of them; 1 runs
+    the one-device program (README.md, "Several devices and hosts").
     """
-    check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params)
+    check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, params, devices)
     integrator = integrator or default_integrator(scene)
     if integrator == "path":
         if preset or params:
@@ -93,7 +97,7 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
             raise JaxppgError(f"{names}: guided-integrator settings need integrator ppg")
         _warn_unreached_lights(scene, nee or "always")
         image, stats, _ = render_path(scene, spp=spp, seconds=seconds, nee=nee or "always",
-                                      seed=seed, progress=progress, stop=stop)
+                                      seed=seed, progress=progress, stop=stop, devices=devices)
         return image, _warn_rejected(stats)
     xml = scene.description.integrator.params if scene.description.integrator.type == "guided_path" else {}
     settings = parameters.resolve(preset, xml, params)
@@ -105,7 +109,7 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
             raise JaxppgError(f"budgetType={kind!r}: choose spp or seconds")
         spp, seconds = (int(xml["budget"]), None) if kind == "spp" else (None, float(xml["budget"]))
     result = render_ppg(scene, settings, spp=spp, seconds=seconds, nee=nee, seed=seed,
-                        progress=progress, stop=stop)
+                        progress=progress, stop=stop, devices=devices)
     return result.image, _warn_rejected(result.stats)
 
 

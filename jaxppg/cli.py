@@ -2,11 +2,13 @@
 
     jaxppg render [SCENE.xml] [--spp N | --time SECONDS] [--integrator path|ppg]
                   [--preset paper|improved] [--nee never|always|kickstart] [--seed S]
+                  [--devices N] [--coordinator HOST:PORT --num-processes N --process-id I]
                   [--set NAME=VALUE ...] [--out IMAGE.exr] [--stats STATS.json]
 
 Writes IMAGE.exr and a tonemapped IMAGE.png beside it (and the stats JSON), all or none;
 the output paths are checked before the scene is loaded. Bad input prints one message and
-exits with status 2.
+exits with status 2. With several processes (`jaxppg.distributed`: the flags, or the
+environment as JAX detects it) only process 0 checks and writes the outputs and prints.
 
 Compiled programs are kept on disk between runs (JAX's persistent compilation cache), as
 Mitsuba 3 keeps its kernels in ~/.drjit: in `JAXPPG_CACHE_DIR`, by default
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import jax
 
-from . import api, io
+from . import api, distributed, io
 from .render import interrupt
 from .guiding import parameters
 from .errors import JaxppgError
@@ -53,9 +55,11 @@ def _number(convert, kind, valid, requirement):
     return parse
 
 
-_spp = _number(int, "a whole number", lambda v: v >= 1, "must be at least 1")
 _seconds = _number(float, "a number of seconds", lambda v: 0 < v < math.inf,
                    "must be a positive, finite number of seconds")
+_count = _number(int, "a whole number", lambda v: v >= 1, "must be at least 1")
+_spp = _count
+_id = _number(int, "a whole number", lambda v: v >= 0, "must be at least 0")
 _seed = _number(int, "an integer", lambda v: api.SEED_RANGE[0] <= v < api.SEED_RANGE[1],
                 "must lie in [-2^63, 2^63)")
 
@@ -75,6 +79,12 @@ def _parser():
                    help="next-event estimation (default: always for path, never for ppg; "
                         "kickstart is ppg only)")
     r.add_argument("--seed", type=_seed, default=0)
+    r.add_argument("--devices", type=_count,
+                   help="local devices (of each process) that share the render (default: all)")
+    r.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0 of a render on several processes (jax.distributed)")
+    r.add_argument("--num-processes", type=_count, help="processes of the render")
+    r.add_argument("--process-id", type=_id, help="this process's id, 0 … num-processes − 1")
     r.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="a guided-integrator parameter, accel=auto|embree|bvh (the ray-query "
                         "accelerator) or an XML <default> parameter")
@@ -94,21 +104,28 @@ def _split_settings(items):
 
 
 def _render(args):
+    if distributed.requested(args.coordinator, args.num_processes, args.process_id):
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    writer = distributed.is_writer()
     defaults, guided = _split_settings(args.set)
     scene_path = args.scene or str(api.DEFAULT_SCENE)
     out = Path(args.out or Path(scene_path).with_suffix(".exr").name)
     if out.suffix.lower() != ".exr":
         raise JaxppgError(f"--out {out}: the image is written as OpenEXR; use a .exr name")
-    io.check_output(out, "--out")
-    io.check_output(out.with_suffix(".png"), "--out (its PNG preview)")
-    if args.stats:
-        io.check_output(args.stats, "--stats")
+    if writer:
+        io.check_output(out, "--out")
+        io.check_output(out.with_suffix(".png"), "--out (its PNG preview)")
+        if args.stats:
+            io.check_output(args.stats, "--stats")
     scene = api.load_scene(scene_path, accel=defaults.pop(ACCEL_PARAMETER, "auto"), **defaults)
     with interrupt.signals(interrupt.Stop()) as stop:
         image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
                                   integrator=args.integrator, nee=args.nee, seed=args.seed,
-                                  preset=args.preset, params=guided, stop=stop)
-        io.write_render(out, image, args.stats, stats)
+                                  preset=args.preset, params=guided, stop=stop, devices=args.devices)
+        if writer:
+            io.write_render(out, image, args.stats, stats)
+    if not writer:
+        return EXIT_STATUS.get(stats["partial_reason"], 0)
     print(f"{out}: {stats['width']}x{stats['height']}, {stats['spp']} spp in "
           f"{stats['render_seconds']:.2f} s ({stats['paths_per_second'] / 1e6:.3f} Mpaths/s, "
           f"compile {stats['compile_seconds']:.1f} s, {stats['device']})")

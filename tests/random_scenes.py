@@ -14,6 +14,9 @@ jaxppg supports:
   (sometimes mirrored) and disks;
 - ``checkerboard`` and ``bitmap`` textures (random PNGs, every wrap mode, both filters) on
   some diffuse reflectances (second stream);
+- from a third stream, some objects' BSDFs replaced by a ``plastic`` or ``roughplastic``
+  (Beckmann or GGX) or a ``principled`` BSDF of random parameters, or wrapped in a ``mask``
+  (a constant or checkerboard opacity);
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``
   (GGX, various IORs), ``twosided`` and, more rarely, Mitsuba's named conductors
   (``material``) and ``thindielectric`` at random;
@@ -37,6 +40,7 @@ unit length (Mitsuba 3 turns normals by such a rotation as if it were orthogonal
 and uses the true inverse transpose), and what the loader refuses (textures on other
 parameters, anisotropic roughness, …).
 """
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -210,8 +214,8 @@ def _png(rng):
 
 
 class _Builder:
-    def __init__(self, rng, extra):
-        self.rng, self.extra = rng, extra
+    def __init__(self, rng, extra, more):
+        self.rng, self.extra, self.more = rng, extra, more
         self.shapes = []
         self.files = {}
         self.features = {"objects": [], "lights": [], "bsdfs": [], "textures": []}
@@ -238,6 +242,36 @@ class _Builder:
             self.features["textures"].append(f"bitmap:{mode}")
         return f'<bsdf type="diffuse">{texture}</bsdf>'
 
+    def varied(self, bsdf):
+        """``bsdf`` or, drawn from the ``more`` stream, a plastic, a principled BSDF or
+        ``bsdf`` under a mask."""
+        r, more = self.more.random(), self.more
+        if r < 0.08:
+            rough = more.random() < 0.6
+            body = _rgb("diffuse_reflectance", more.uniform(0.05, 0.9, 3))
+            body += f'<float name="int_ior" value="{more.uniform(1.2, 1.9):.3f}"/>'
+            if rough:
+                body += (f'<string name="distribution" value="{more.choice(["ggx", "beckmann"])}"/>'
+                         f'<float name="alpha" value="{more.uniform(0.05, 0.6):.3f}"/>')
+            return f'<bsdf type="{"rough" if rough else ""}plastic">{body}</bsdf>'
+        if r < 0.16:
+            body = _rgb("base_color", more.uniform(0.05, 0.9, 3))
+            for name, p in (("metallic", 0.5), ("roughness", 1.0), ("spec_trans", 0.3),
+                            ("clearcoat", 0.3), ("sheen", 0.3), ("anisotropic", 0.2)):
+                if more.random() < p:
+                    body += f'<float name="{name}" value="{more.uniform(0.1, 0.9):.3f}"/>'
+            return f'<bsdf type="principled">{body}</bsdf>'
+        if r < 0.24:
+            if more.random() < 0.5:
+                opacity = f'<float name="opacity" value="{more.uniform(0.2, 0.9):.3f}"/>'
+            else:
+                opacity = (f'<texture type="checkerboard" name="opacity">'
+                           f'{_rgb("color0", more.uniform(0, 1, 3))}{_rgb("color1", more.uniform(0, 1, 3))}'
+                           f'<transform name="to_uv"><scale value="{more.uniform(1, 4):.3f}"/>'
+                           '</transform></texture>')
+            return f'<bsdf type="mask">{opacity}{bsdf}</bsdf>'
+        return bsdf
+
     def shape(self, kind, transform, bsdf=None, emitter=None, flip=False, face_normals=False):
         body = transform
         if kind in ("obj", "ply"):
@@ -251,9 +285,9 @@ class _Builder:
         if face_normals and kind in ("obj", "ply"):
             body += '<boolean name="face_normals" value="true"/>'
         if bsdf:
-            bsdf = self.textured(bsdf)
+            bsdf = self.varied(self.textured(bsdf))
             body += bsdf
-            self.features["bsdfs"].append(bsdf.split('"')[1] + ("/" + bsdf.split('"')[3] if "twosided" in bsdf else ""))
+            self.features["bsdfs"].append("/".join(re.findall(r'<bsdf type="(\w+)"', bsdf)))
         if emitter:
             body += emitter
         self.shapes.append(f'<shape type="{kind}">{body}</shape>')
@@ -281,7 +315,7 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
     # analytic shapes and textures come from a stream of their own: the rest of a seed's
     # scene does not depend on them
     extra = np.random.default_rng([seed, 7])
-    b = _Builder(rng, extra)
+    b = _Builder(rng, extra, np.random.default_rng([seed, 9]))
     room = rng.choice(ROOM_KINDS, p=[0.5, 0.3, 0.2])
     half = rng.uniform(0.8, 2.0, 3)
     env = None

@@ -11,7 +11,7 @@ import pytest
 from jaxppg import vecmath
 from jaxppg.guiding import mixture, sdtree
 from conductor_table import mitsuba_conductor_table
-from jaxppg.render import bsdf, conductors, fresnel, microfacet
+from jaxppg.render import bsdf, conductors, fresnel, microfacet, texture
 from sphere_chi2 import fine_grid, sphere_fit_pvalue
 
 mi = pytest.importorskip("mitsuba")
@@ -114,6 +114,17 @@ SPECS = [
     ("thindielectric_inverted", "thindielectric",
      {"int_ior": 1.0, "ext_ior": "diamond", "specular_reflectance": (0.9, 0.8, 0.7),
       "specular_transmittance": (0.5, 0.7, 0.9)}, None),
+    # masks: the nested BSDF times the opacity, and a null lobe (rgb opacity: its mean)
+    ("mask_diffuse", "mask", {"opacity": 0.3}, ("diffuse", {"reflectance": (0.2, 0.5, 0.8)})),
+    ("mask_roughplastic", "mask", {"opacity": (0.9, 0.6, 0.3)},
+     ("roughplastic", {**GGX, "alpha": 0.2})),
+    ("mask_roughdielectric", "mask", {"opacity": 0.7}, ("roughdielectric", {**GGX, "alpha": 0.3})),
+    ("mask_conductor", "mask", {}, ("conductor", {"eta": CU, "k": CU_K})),
+    # the principled BSDF in the table (its lobes are compared in tests/test_principled.py)
+    ("principled_default", "principled", {}, None),
+    ("mask_principled", "mask", {"opacity": 0.6},
+     ("principled", {"metallic": 0.3, "clearcoat": 0.5, "sheen": 0.3,
+                     "base_color": (0.8, 0.4, 0.2)})),
 ]
 SPEC_IDS = [s[0] for s in SPECS]
 # compared with Mitsuba 3 with -m slow only
@@ -155,7 +166,8 @@ ALL_SPECS = SPECS + [(t + "_1e-4", t, {**GGX, "alpha": 1e-4}, None)
                      for t in ("roughconductor", "roughdielectric")]
 DELTA = {"twosided_conductor", "conductor_mirror", "conductor_etak", "dielectric_default", "dielectric_water",
          "dielectric_inverted", "conductor_Au", "thindielectric_default", "thindielectric_inverted",
-         "conductor_Ag", "conductor_TiO2-e", "thindielectric_water", "thindielectric_equal_ior"}
+         "conductor_Ag", "conductor_TiO2-e", "thindielectric_water", "thindielectric_equal_ior",
+         "mask_conductor"}
 COMPARED = ([pytest.param(s, id=s[0]) for s in SPECS + RANDOM_SPECS]
             + [pytest.param(s, id=s[0], marks=pytest.mark.slow) for s in SLOW_SPECS])
 
@@ -320,6 +332,9 @@ def test_diffuse_fresnel_reflectance_is_mitsubas():
     ("roughplastic", {"int_ior": 1.5, "ext_ior": 1.5}, [], ["int_ior", "ext_ior"]),
     ("roughplastic", {"alpha_u": 0.1, "alpha_v": 0.3}, [], ["alpha_u", "alpha_v"]),
     ("roughplastic", {"distribution": "phong"}, [], ["distribution"]),
+    ("mask", {"opacity": 0.5}, [], ["mask", "nested", "0"]),
+    ("mask", {}, [("diffuse", {}), ("diffuse", {})], ["mask", "nested", "2"]),
+    ("mask", {"opacity": "half"}, [("diffuse", {})], ["mask", "opacity"]),
 ])
 def test_unsupported_input_names_the_parameter(type_name, props, nested, words):
     inner = [bsdf.make_material(t, p, []) for t, p in nested]
@@ -327,6 +342,24 @@ def test_unsupported_input_names_the_parameter(type_name, props, nested, words):
         bsdf.make_material(type_name, props, inner)
     for w in words:
         assert w in str(err.value), (w, str(err.value))
+
+
+def test_textured_roughness_and_masks_where_mitsuba_takes_them():
+    """A roughness texture on the kinds whose roughness Mitsuba reads per hit (not the rough
+    plastic, whose tables depend on it); a mask's opacity clipped to [0, 1], a texture kept
+    for the opacity row; a mask of a mask refused."""
+    tex = texture.Texture(texture.CHECKERBOARD)
+    for kind in bsdf.TEXTURED_ROUGHNESS:
+        assert bsdf.make_material(kind, {"alpha": tex}, []).textures == (("alpha", tex),)
+    with pytest.raises(ValueError, match="roughplastic: parameter 'alpha' does not take a texture"):
+        bsdf.make_material("roughplastic", {"alpha": tex}, [])
+    inner = bsdf.make_material("diffuse", {}, [])
+    assert bsdf.make_material("mask", {"opacity": 1.7}, [inner]).opacity == 1.0
+    assert not bsdf.make_material("mask", {"opacity": 1.0}, [inner]).masked
+    masked = bsdf.make_material("mask", {"opacity": tex}, [inner])
+    assert masked.masked and masked.textures == (("opacity", tex),)
+    with pytest.raises(ValueError, match="already a mask"):
+        bsdf.make_material("mask", {}, [masked])
 
 
 @pytest.mark.parametrize("type_name,props,nested", [
@@ -637,8 +670,10 @@ def test_weight_is_eval_over_pdf(spec):
     f, p = (np.asarray(x) for x in EVAL_PDF(mats, mid, wi, s.wo))
     delta = np.asarray(s.delta)
     valid = (np.asarray(s.pdf) > 0) & ~delta
-    # only the smooth plastic has a delta lobe besides its smooth one
-    assert valid.sum() > n // 4 and np.any(delta) == (_material(spec).kind == "plastic")
+    # only the smooth plastic and masks have a delta lobe besides their smooth ones
+    material = _material(spec)
+    assert valid.sum() > n // (10 if material.masked else 4)
+    assert np.any(delta) == (material.kind == "plastic" or material.masked)
     assert np.all(np.asarray(s.weight)[:, np.asarray(s.pdf) == 0] == 0)
     np.testing.assert_allclose(np.asarray(s.pdf)[valid], p[valid], rtol=2e-3)
     np.testing.assert_allclose(np.asarray(s.weight)[:, valid], f[:, valid] / p[valid], rtol=2e-3)

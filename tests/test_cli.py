@@ -140,6 +140,7 @@ def test_bad_scene_from_the_shell_has_no_traceback(tmp_path):
     assert "Traceback" not in run.stderr and "bad.xml" in run.stderr and "teapot" in run.stderr
 
 
+@pytest.mark.slow
 def test_compiled_programs_are_kept_on_disk_between_runs(tmp_path):
     """The command line keeps its compiled programs in ~/.cache/jaxppg: the first run writes
     the path tracer's launch there, a second run finds everything it needs (writes nothing

@@ -160,6 +160,7 @@ def test_learned_alpha_falls_on_diffuse_box_with_a_small_light_and_no_nee():
     assert mean_learned_alpha(guided("cornell-box-small-light", 1024, nee="never", res=128)) < 0.45
 
 
+@pytest.mark.slow
 def test_huge_radiance_and_tiny_light_stay_finite(tmp_path):
     text = (SCENES / "cornell-box-small-light.xml").read_text()
     text = text.replace('<scale x="0.04" y="0.04" z="0.04"/>', '<scale x="0.0005" y="0.0005" z="0.0005"/>')

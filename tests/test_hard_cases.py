@@ -108,6 +108,7 @@ def scaled_renders(tmp_path_factory):
     return renders
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", SCALES[1:])
 def test_a_scaled_scene_renders_the_unscaled_image(scaled_renders, scale):
     """At 10⁻³ the ray offsets must shrink with the scene: Mitsuba's, (1 + max|p|) · 1500 ulps,
@@ -138,6 +139,7 @@ def tiny_light(tmp_path, res):
     return scene, expected.mean(axis=(1, 3))
 
 
+@pytest.mark.slow
 def test_tiny_light_of_huge_radiance_without_nee(tmp_path):
     """Samples of 8·10⁶, records of 10⁷ / p, D-tree sums and α's gradients of that size stay
     finite and the image is the closed form's (at 16² and 1024 spp only the image mean is
@@ -292,6 +294,7 @@ def disk_floors(folder):
                          inner=f'<bsdf type="diffuse"><float name="reflectance" value="{DISK_RHO}"/></bsdf>')]
 
 
+@pytest.mark.slow
 def test_coincident_sliver_floors_render_the_closed_form(tmp_path):
     """Path tracing with NEE on the two coincident disks of `disk_floors`: a ray through the
     slivers' shared edges that found no triangle would see black below (the disk darker by

@@ -43,6 +43,7 @@ def box():
     return jaxppg.load_scene(SCENES / "cornell-box.xml", res="16")
 
 
+@pytest.mark.slow
 def test_tiled_render_covers_every_pixel_once_per_sample(box, monkeypatch):
     """With 100 paths per launch the 256 pixels take 3 tiles, the last one running past the
     film: every pixel still gets exactly spp samples, and the image agrees with the untiled
@@ -76,6 +77,7 @@ def test_stop_before_the_first_launch_is_nothing_rendered(box):
         driver.render_path(box, spp=4, stop=stop)
 
 
+@pytest.mark.slow
 def test_stopped_guided_render_combines_the_running_iteration(box, monkeypatch):
     """Stopped halfway through the launches of a 64-spp render: the stats list the running
     iteration with the samples it took, the weights sum to one, and the image is finite and

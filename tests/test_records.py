@@ -89,6 +89,7 @@ def test_furnace_records_are_unbiased(tmp_path, nee, guided):
         assert abs(values.mean() - expected) < 5 * standard_error, (i, values.mean(), expected)
 
 
+@pytest.mark.slow
 def test_compacted_wavefront_keeps_every_paths_records(tmp_path, monkeypatch):
     """With paths moved between lanes after every bounce (compaction in chunks), each path's
     vertex records and their local radiance are those of the wavefront that never moves them."""

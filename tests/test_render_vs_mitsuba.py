@@ -33,6 +33,9 @@ CASES = {
     ("cornell-box-metal", "never"): (4096, True),
     ("textured-spheres", "always"): (1536, False),
     ("textured-spheres", "never"): (8192, True),    # the sun: se 0.29 % at 4096
+    # the sun under the canopy is found by BSDF sampling alone
+    ("pergola", "always"): (8192, True),
+    ("pergola", "never"): (16384, True),
 }
 
 
@@ -209,3 +212,79 @@ def test_textures_match_mitsuba(tmp_path, integrator):
     barycentrics swapped fails this)."""
     _texture_images(tmp_path)
     assert_renders_agree(_write_spheres(tmp_path / "textured.xml", TEXTURED), PLASTICS_SPP, integrator)
+
+
+MASKED = _on_stage(
+    '<bsdf type="diffuse"><rgb name="reflectance" value="0.6, 0.55, 0.5"/></bsdf>',
+    """<bsdf type="mask"><float name="opacity" value="0.4"/>
+            <bsdf type="plastic"><rgb name="diffuse_reflectance" value="0.1, 0.3, 0.7"/></bsdf>
+        </bsdf>""",
+    """<bsdf type="roughconductor"><string name="material" value="Cu"/>
+            <texture type="bitmap" name="alpha"><string name="filename" value="roughness.png"/>
+                <transform name="to_uv"><scale x="3" y="2"/></transform></texture>
+        </bsdf>""",
+    """
+    <shape type="rectangle">
+        <transform name="to_world"><scale x="0.3" y="0.3" z="1"/><rotate x="1" angle="90"/>
+            <translate x="0.3" y="2.2" z="1.7"/></transform>
+        <emitter type="area"><rgb name="radiance" value="15, 15, 14"/></emitter>
+    </shape>
+    <shape type="rectangle">
+        <transform name="to_world"><scale x="1.4" y="0.9" z="1"/><rotate x="1" angle="80"/>
+            <translate x="0.3" y="1.2" z="1.7"/></transform>
+        <bsdf type="mask">
+            <texture type="bitmap" name="opacity"><string name="filename" value="leaf.png"/></texture>
+            <bsdf type="twosided"><bsdf type="diffuse">
+                <texture type="checkerboard" name="reflectance">
+                    <transform name="to_uv"><scale value="4"/></transform></texture>
+            </bsdf></bsdf>
+        </bsdf>
+    </shape>""")
+
+
+def _mask_images(folder):
+    """A grey PNG of round holes (opacity 0 inside, 1 outside, a soft rim) and a grey PNG
+    ramp of roughness values, both made here."""
+    import numpy as np
+    from PIL import Image
+    y, x = np.mgrid[0:32, 0:48] / np.array([32.0, 48.0])[:, None, None]
+    holes = np.clip(4 * (np.hypot((3 * x) % 1 - 0.5, (2 * y) % 1 - 0.5) - 0.3), 0, 1)
+    Image.fromarray(np.round(255 * holes).astype(np.uint8), "L").save(folder / "leaf.png")
+    ramp = 0.05 + 0.6 * x * (0.5 + 0.5 * y)
+    Image.fromarray(np.round(255 * ramp).astype(np.uint8), "L").save(folder / "roughness.png")
+
+
+@pytest.mark.parametrize("integrator", ["path", pytest.param("ppg", marks=[pytest.mark.slow])])
+def test_masks_and_roughness_textures_match_mitsuba(tmp_path, integrator):
+    """A leaf-like cut-out (a bitmap opacity with round holes over a two-sided checkerboard
+    diffuse) under a small area light, a plastic sphere of opacity 0.4 and a copper sphere
+    whose roughness is a bitmap, NEE on: the small light reaches the floor only through the
+    holes, by the null lobe (shadow rays stop at the cut-out in both renderers), and both of
+    jaxppg's integrators agree with Mitsuba 3 (taking the null lobe for a non-delta one, so
+    that MIS weights the light found through the holes, fails this by 1 %, z −4.8)."""
+    _mask_images(tmp_path)
+    assert_renders_agree(_write_spheres(tmp_path / "masked.xml", MASKED), 2 * PLASTICS_SPP, integrator)
+
+
+PRINCIPLED = _on_stage(
+    """<bsdf type="principled">
+            <texture type="checkerboard" name="base_color">
+                <rgb name="color0" value="0.6, 0.5, 0.4"/><rgb name="color1" value="0.2, 0.3, 0.5"/>
+                <transform name="to_uv"><scale value="5"/></transform></texture>
+            <float name="roughness" value="0.4"/><float name="sheen" value="0.5"/></bsdf>""",
+    """<bsdf type="principled"><rgb name="base_color" value="0.9, 0.5, 0.2"/>
+            <float name="metallic" value="0.7"/><float name="roughness" value="0.3"/>
+            <float name="anisotropic" value="0.5"/><float name="clearcoat" value="0.8"/>
+        </bsdf>""",
+    """<bsdf type="principled"><rgb name="base_color" value="0.7, 0.9, 0.8"/>
+            <float name="spec_trans" value="0.8"/><float name="roughness" value="0.2"/>
+            <float name="eta" value="1.4"/></bsdf>""")
+
+
+@pytest.mark.parametrize("integrator", ["path", pytest.param("ppg", marks=[pytest.mark.slow])])
+def test_principled_matches_mitsuba(tmp_path, integrator):
+    """Principled BSDFs (a sheen floor with a checkerboard base colour, an anisotropic
+    clear-coated metal and a rough transmissive sphere) under the stage's lights, NEE on: both of jaxppg's integrators
+    agree with Mitsuba 3."""
+    assert_renders_agree(_write_spheres(tmp_path / "principled.xml", PRINCIPLED), PLASTICS_SPP,
+                         integrator)

@@ -472,7 +472,7 @@ def test_missing_version_and_unknown_tags(tmp_path):
     path.write_text("<scene>\n</scene>\n")
     with pytest.raises(SceneError, match="nov.xml:1: <scene>: missing version"):
         load_description(path)
-    bad(tmp_path, "<medium type=\"homogeneous\"/>", "<medium", "<medium type=\"homogeneous\">",
+    bad(tmp_path, "<phase type=\"isotropic\"/>", "<phase", "<phase type=\"isotropic\">",
         "unsupported element")
     bad(tmp_path, '<shape type="cube"><texture type="bitmap"/></shape>', "<texture",
         "supported only on a BSDF's colour parameters")
@@ -483,7 +483,7 @@ def test_missing_version_and_unknown_tags(tmp_path):
 
 @pytest.mark.parametrize("body, marker, fragments", [
     ('<shape type="cylinder"/>', "cylinder", ("<shape type=\"cylinder\">", "unsupported shape type")),
-    ('<integrator type="volpath"/>', "volpath", ("<integrator type=\"volpath\">",)),
+    ('<integrator type="volpathmis"/>', "volpathmis", ("<integrator type=\"volpathmis\">",)),
     ('<shape type="cube"><bsdf type="blendbsdf"/></shape>', "blendbsdf",
      ("<bsdf type=\"blendbsdf\">", "blendbsdf")),
     ('<emitter type="projector"/>', "projector", ("<emitter type=\"projector\">", "point, spot")),
@@ -502,7 +502,7 @@ def test_unknown_plugins_and_parameters(tmp_path, body, marker, fragments):
     ('<integer name="max_depth" value="1.5"/>', 'could not parse integer value "1.5"'),
     ('<boolean name="hide_emitters" value="1"/>', 'could not parse boolean value "1"'),
     ('<rgb name="radiance" value="1, 2"/>', "1 or 3 numbers"),
-    ('<spectrum name="radiance" value="400:1, 500:2"/>', "constant spectra"),
+    ('<spectrum name="radiance" value="500:1, 400:2"/>', "wavelengths must increase"),
     ('<float name="fov" value="20" foo="1"/>', 'unexpected attribute "foo"'),
 ])
 def test_bad_values(tmp_path, prop, fragment):
@@ -1089,7 +1089,7 @@ LONG = ", ".join(f"{400 + 10 * i}:0.{i % 10}" for i in range(150))    # about 1,
 
 
 @pytest.mark.parametrize("body, marker", [
-    (f'<shape type="cube"><bsdf type="diffuse"><spectrum name="reflectance" value="{LONG}"/>'
+    (f'<shape type="cube"><bsdf type="diffuse"><spectrum name="reflectance" value="{LONG}, x"/>'
      "</bsdf></shape>", "<spectrum"),
     (f'<shape type="cube"><bsdf type="diffuse"><float name="reflectance" value="{LONG}"/>'
      "</bsdf></shape>", "reflectance"),

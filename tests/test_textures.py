@@ -82,20 +82,22 @@ def _table(textures_list):
 
 
 EVALUATE = jax.jit(texture.evaluate)
+EVALUATE_1 = jax.jit(texture.evaluate_1)
 
 
-def _jaxppg_lookup(tex, uvs):
+def _jaxppg_lookup(tex, uvs, evaluate=EVALUATE):
     table = _table([tex])
-    return np.asarray(EVALUATE(table, jnp.zeros(uvs.shape[1], jnp.int32), jnp.asarray(uvs, jnp.float32)))
+    return np.asarray(evaluate(table, jnp.zeros(uvs.shape[1], jnp.int32), jnp.asarray(uvs, jnp.float32)))
 
 
-def _mitsuba_lookup(plugin, uvs):
+def _mitsuba_lookup(plugin, uvs, scalar=False):
+    """Mitsuba's ``eval`` (``[3, N]``) or, ``scalar``, ``eval_1`` (``[N]``) at ``uvs``."""
     tex = mi.load_dict(plugin)
     si = mi.SurfaceInteraction3f()
     out = []
     for u, v in uvs.T:
         si.uv = mi.Point2f(float(u), float(v))
-        out.append(np.array(tex.eval(si), np.float64).reshape(-1))
+        out.append(np.array(tex.eval_1(si) if scalar else tex.eval(si), np.float64).reshape(-1))
     return np.array(out).T
 
 
@@ -139,6 +141,27 @@ def test_checkerboard_matches_mitsuba():
                   "color1": {"type": "rgb", "value": [0.05, 0.6, 0.2]}}
         np.testing.assert_allclose(_jaxppg_lookup(tex, UVS), _mitsuba_lookup(plugin, UVS),
                                    rtol=1e-5, atol=1e-6)
+
+
+def test_scalar_lookups_match_mitsuba(image_files):
+    """Roughness and opacity read textures as Mitsuba's ``eval_1``: a bitmap's luminance, a
+    checkerboard's colour mean with its colours' places traded."""
+    for name, path, raw in image_files:
+        plugin = {"type": "bitmap", "filename": str(path), "raw": raw,
+                  "to_uv": mi.ScalarTransform4f(TO_UV)}
+        tex = texture.Texture(texture.BITMAP, to_uv=textures._uv_map(TO_UV),
+                              pixels=images.read_image(str(path), raw=raw))
+        ours = _jaxppg_lookup(tex, UVS, EVALUATE_1)
+        theirs = _mitsuba_lookup(plugin, UVS, scalar=True)[0]
+        off = np.abs(ours - theirs) > 1e-4 * max(1.0, np.abs(theirs).max())
+        assert off.mean() <= 0.01, (name, ours[off][:3], theirs[off][:3])
+    tex = texture.Texture(texture.CHECKERBOARD, to_uv=textures._uv_map(TO_UV),
+                          color0=(0.9, 0.1, 0.3), color1=(0.05, 0.6, 0.2))
+    plugin = {"type": "checkerboard", "to_uv": mi.ScalarTransform4f(TO_UV),
+              "color0": {"type": "rgb", "value": [0.9, 0.1, 0.3]},
+              "color1": {"type": "rgb", "value": [0.05, 0.6, 0.2]}}
+    np.testing.assert_allclose(_jaxppg_lookup(tex, UVS, EVALUATE_1),
+                               _mitsuba_lookup(plugin, UVS, scalar=True)[0], rtol=1e-5, atol=1e-6)
 
 
 def test_several_textures_in_one_table(image_files):

@@ -3,8 +3,10 @@
 Kinds: ``diffuse``, ``conductor`` (smooth), ``roughconductor`` (Beckmann or GGX),
 ``dielectric`` (smooth), ``roughdielectric`` (Beckmann or GGX), ``plastic`` and
 ``roughplastic`` (a diffuse base under a smooth or rough dielectric coating),
-``thindielectric`` (a thin sheet: mirror reflection or straight transmission); ``twosided``
-is a flag on its nested material. Parameter names and defaults are Mitsuba 3's. Device
+``thindielectric`` (a thin sheet: mirror reflection or straight transmission),
+``principled`` (`jaxppg.render.principled`, its parameters a row per material); ``twosided``
+is a flag on its nested material, and ``mask`` an opacity o on it: the nested BSDF scaled by
+o, plus a null lobe that lets the light pass straight on with probability 1 − o. Parameter names and defaults are Mitsuba 3's. Device
 functions work in the local shading frame (z = normal), ``wi`` towards the previous vertex,
 ``wo`` the queried/sampled direction, and return ``f(wi, wo) |cos θo|`` like Mitsuba's
 ``BSDF::eval`` in radiance mode.
@@ -22,15 +24,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxppg.render import conductors, fresnel, microfacet, warp
+from jaxppg.render import conductors, fresnel, microfacet, principled, warp
+from jaxppg.render.plugin_values import real as _float, rgb as _rgb
 from jaxppg.render.texture import Texture
 from jaxppg.vecmath import dot, once, take
 
 (DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC, PLASTIC, ROUGHPLASTIC,
- THINDIELECTRIC) = range(8)
+ THINDIELECTRIC, PRINCIPLED) = range(9)
 KINDS = {"diffuse": DIFFUSE, "conductor": CONDUCTOR, "roughconductor": ROUGHCONDUCTOR,
          "dielectric": DIELECTRIC, "roughdielectric": ROUGHDIELECTRIC, "plastic": PLASTIC,
-         "roughplastic": ROUGHPLASTIC, "thindielectric": THINDIELECTRIC}
+         "roughplastic": ROUGHPLASTIC, "thindielectric": THINDIELECTRIC,
+         "principled": PRINCIPLED}
 
 # Mitsuba 3's named indices of refraction (include/mitsuba/render/ior.h).
 IOR_TABLE = {
@@ -54,7 +58,9 @@ _ALLOWED = {
     "plastic": _PLASTIC,
     "roughplastic": _PLASTIC | {"distribution", "alpha", "alpha_u", "alpha_v", "sample_visible"},
     "thindielectric": {"int_ior", "ext_ior", "specular_reflectance", "specular_transmittance"},
+    "principled": principled.ALLOWED,
     "twosided": set(),
+    "mask": {"opacity"},
 }
 
 
@@ -71,8 +77,10 @@ class Material:
     albedo (``diffuse_reflectance``), ``nonlinear``, the ``specular_weight`` that steers
     lobe sampling, the coating's ``internal`` diffuse reflectance and, rough, its
     ``transmittance_table`` t(μ_k) (`microfacet.interface_albedos`). ``textures`` pairs
-    the rows ``reflectance``, ``transmittance`` and ``diffuse`` with the `Texture` that
-    replaces them at each hit; the row itself then holds the texture's mean.
+    the rows ``reflectance``, ``transmittance``, ``diffuse``, ``alpha`` and ``opacity`` with
+    the `Texture` that replaces them at each hit; the row itself then holds the texture's
+    mean. ``opacity`` is a ``mask``'s (1: opaque, no mask); ``principled_row`` a principled
+    BSDF's parameters (`principled.pack_row`).
     """
     kind: str
     reflectance: tuple = (0.5, 0.5, 0.5)
@@ -89,28 +97,13 @@ class Material:
     internal: float = 0.0
     transmittance_table: tuple = ()
     textures: tuple = ()
+    opacity: float = 1.0
+    principled_row: tuple = ()
 
-
-def _rgb(type_name, name, value):
-    """A Mitsuba spectrum parameter: an (r, g, b) tuple or a float meaning grey."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, tuple, list)):
-        raise ValueError(f"{type_name}: parameter '{name}' must be an rgb or float value, "
-                         f"got {value!r}")
-    if isinstance(value, (tuple, list)):
-        if len(value) != 3:
-            raise ValueError(f"{type_name}: parameter '{name}' must have 3 components")
-        rgb = tuple(float(c) for c in value)
-    else:
-        rgb = (float(value),) * 3
-    if not all(np.isfinite(rgb)):
-        raise ValueError(f"{type_name}: parameter '{name}' must be finite, got {value!r}")
-    return rgb
-
-
-def _float(type_name, name, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise ValueError(f"{type_name}: parameter '{name}' must be a finite float, got {value!r}")
-    return float(value)
+    @property
+    def masked(self) -> bool:
+        """The material lets light pass with some probability (a ``mask`` below opacity 1)."""
+        return self.opacity < 1.0 or any(row == "opacity" for row, _ in self.textures)
 
 
 def _ior(type_name, name, value):
@@ -206,9 +199,12 @@ def _plastic(type_name, props):
                    transmittance_table=table)
 
 
-# The parameters that take a texture, and the `Material` row each one fills.
+# The parameters that take a texture, and the `Material` row each one fills; a roughness
+# texture only on the kinds whose roughness Mitsuba 3 reads per hit.
 TEXTURED = {"reflectance": "reflectance", "specular_reflectance": "reflectance",
-            "specular_transmittance": "transmittance", "diffuse_reflectance": "diffuse"}
+            "specular_transmittance": "transmittance", "diffuse_reflectance": "diffuse",
+            "base_color": "reflectance", "alpha": "alpha", "opacity": "opacity"}
+TEXTURED_ROUGHNESS = ("roughconductor", "roughdielectric")
 
 
 def _textured(type_name, props):
@@ -217,9 +213,10 @@ def _textured(type_name, props):
     textures = []
     for name, value in props.items():
         if isinstance(value, Texture):
-            if name not in TEXTURED:
+            if name not in TEXTURED or (name == "alpha" and type_name not in TEXTURED_ROUGHNESS):
                 raise ValueError(f"{type_name}: parameter '{name}' does not take a texture here "
-                                 f"(textured parameters: {', '.join(TEXTURED)})")
+                                 f"(textured parameters: {', '.join(TEXTURED)}; 'alpha' on "
+                                 f"{' and '.join(TEXTURED_ROUGHNESS)})")
             textures.append((TEXTURED[name], value))
     plain = {k: (v.mean if isinstance(v, Texture) else v) for k, v in props.items()}
     return plain, tuple(textures)
@@ -234,7 +231,9 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
     isotropic, Beckmann (Mitsuba's default) or GGX; ``sample_visible`` is accepted but visible
     normals are always sampled (same image, less noise); named conductors ("Au", ...) take
     Mitsuba 3's RGB values (`conductors`); ``twosided`` takes one non-transmissive BSDF (not
-    a dielectric of any kind) and returns it with ``twosided=True``, textures included.
+    a dielectric of any kind) and returns it with ``twosided=True``, textures included;
+    ``mask`` takes one BSDF and an ``opacity`` (float, rgb meaning its channel mean, or a
+    texture; default 0.5, clipped to [0, 1] as in Mitsuba 3) and returns it with that opacity.
     """
     props, textures = _textured(type_name, props)
     material = _make_material(type_name, props, nested)
@@ -253,12 +252,14 @@ def _make_material(type_name, props, nested):
         if len(nested) != 1:
             raise ValueError(f"twosided: needs exactly one nested BSDF, got {len(nested)}")
         inner = nested[0]
-        if inner.kind in ("dielectric", "roughdielectric", "thindielectric"):
-            raise ValueError(f"twosided: the nested BSDF '{inner.kind}' transmits; "
-                             "only non-transmissive BSDFs can be nested")
+        if inner.kind in ("dielectric", "roughdielectric", "thindielectric", "principled"):
+            raise ValueError(f"twosided: the nested BSDF '{inner.kind}' has a transmission "
+                             "or back-side lobe; only one-sided reflective BSDFs can be nested")
         if inner.twosided:
             raise ValueError("twosided: the nested BSDF is already twosided")
         return replace(inner, twosided=True)
+    if type_name == "mask":
+        return _mask(props, nested)
     if nested:
         raise ValueError(f"{type_name}: does not take a nested BSDF")
 
@@ -267,6 +268,10 @@ def _make_material(type_name, props, nested):
                                                     props.get("reflectance", 0.5)))
     if type_name in ("plastic", "roughplastic"):
         return _plastic(type_name, props)
+    if type_name == "principled":
+        params = principled.parameters(props)
+        return Material("principled", reflectance=params.base_color,
+                        principled_row=tuple(float(x) for x in principled.pack_row(params)))
     spec_r = _rgb(type_name, "specular_reflectance", props.get("specular_reflectance", 1.0))
     if type_name in ("conductor", "roughconductor"):
         eta, k = _conductor_ior(type_name, props)
@@ -286,11 +291,24 @@ def _make_material(type_name, props, nested):
                     eta=int_ior / ext_ior, beckmann=beckmann)
 
 
+def _mask(props, nested):
+    """The nested material of a ``mask`` with its opacity (see `make_material`)."""
+    if len(nested) != 1:
+        raise ValueError(f"mask: needs exactly one nested BSDF, got {len(nested)}")
+    inner = nested[0]
+    if inner.masked:
+        raise ValueError("mask: the nested BSDF is already a mask")
+    opacity = float(np.mean(_rgb("mask", "opacity", props.get("opacity", 0.5))))
+    return replace(inner, opacity=min(max(opacity, 0.0), 1.0))
+
+
 class Materials(NamedTuple):
     """The material table on the device, indexed by material id (RGB rows are ``[3, M]``).
 
     `gather` makes every field but ``coating`` per ray; ``coating`` stays the whole table,
     read at ``index`` where a plastic needs it (so that the rows every ray gathers do not grow).
+    ``opacity`` is None when no material is a ``mask`` (the program then has no null lobe),
+    ``principled`` when none is principled.
     """
     kind: object          # int32 [M]
     twosided: object      # bool [M]
@@ -302,6 +320,8 @@ class Materials(NamedTuple):
     cond_eta: object      # float32 [3, M]
     cond_k: object        # float32 [3, M]
     diffuse: object       # float32 [3, M], a plastic's base tint (`plastic_tint`; else 0)
+    opacity: object       # float32 [M], a mask's opacity (else 1), or None
+    principled: object    # float32 [principled.ROW, M] (zeros for other kinds), or None
     index: object         # int32 [M], the material id
     coating: object       # float32 [M · COATING], per material `_coating_row`, row-major
 
@@ -351,6 +371,11 @@ def pack_materials(materials) -> Materials:
         reflectance=col("reflectance"), transmittance=col("transmittance"),
         cond_eta=col("cond_eta"), cond_k=col("cond_k"),
         diffuse=jnp.asarray(np.array([_diffuse_row(m) for m in materials], np.float32).T),
+        opacity=(jnp.asarray(np.array([m.opacity for m in materials], np.float32))
+                 if any(m.masked for m in materials) else None),
+        principled=(jnp.asarray(np.array([m.principled_row or (0.0,) * principled.ROW
+                                          for m in materials], np.float32).T)
+                    if any(m.kind == "principled" for m in materials) else None),
         index=jnp.arange(len(materials), dtype=jnp.int32),
         coating=jnp.asarray(np.concatenate([_coating_row(m) for m in materials]), jnp.float32))
 
@@ -374,7 +399,8 @@ def gather(mats, mid) -> Materials:
     samples at the same points gathers once."""
     def rows(mats, mid):
         mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
-        per_ray = {f: take(getattr(mats, f), mid) for f in Materials._fields[:-2]}
+        per_ray = {f: None if getattr(mats, f) is None else take(getattr(mats, f), mid)
+                   for f in Materials._fields[:-2]}
         return Materials(**per_ray, index=mid, coating=mats.coating)
     return once(rows, mats, mid)
 
@@ -414,8 +440,14 @@ def eval_pdf(mats, mid, wi, wo):
 
 
 def eval_pdf_at(g, wi, wo):
-    """:func:`eval_pdf` for materials ``g`` from :func:`gather`."""
-    return _if_all_diffuse(_eval_diffuse, _eval_general, g, wi, wo)
+    """:func:`eval_pdf` for materials ``g`` from :func:`gather`; a mask scales both by its
+    opacity o (its null lobe is a delta)."""
+    f, pdf = _if_all_diffuse(_eval_diffuse, _eval_general, g, wi, wo)
+    if g.principled is not None:
+        f, pdf = _with_principled(principled.eval_pdf, g, (f, pdf), wi, wo)
+    if g.opacity is None:
+        return f, pdf
+    return f * g.opacity, pdf * g.opacity
 
 
 def _if_all_diffuse(diffuse, general, g, *args):
@@ -424,6 +456,20 @@ def _if_all_diffuse(diffuse, general, g, *args):
     microfacet and Fresnel arithmetic that the branch-free general form evaluates for every ray.
     Being a conditional, it also computes its result once (see `vecmath.once`)."""
     return jax.lax.cond(jnp.all(g.kind == DIFFUSE), diffuse, general, g, *args)
+
+
+def _with_principled(fn, g, result, *args):
+    """``result`` with ``fn(rows, *args)`` (`principled.eval_pdf` or `principled.sample`) on
+    the lanes of principled materials, computed when some lane is one (checked at run time);
+    their base colour is the ``reflectance`` row (which a texture may have replaced)."""
+    is_principled = g.kind == PRINCIPLED
+
+    def overlay(result, *args):
+        rows = jnp.concatenate([g.reflectance, g.principled[3:]])
+        return jax.tree.map(lambda ours, other: jnp.where(is_principled, ours, other),
+                            fn(rows, *args), result)
+    return jax.lax.cond(jnp.any(is_principled), overlay, lambda result, *_: result,
+                        result, *args)
 
 
 def _if_plastic(fn, g, *args):
@@ -563,8 +609,34 @@ def sample(mats, mid, wi, u_lobe, u_dir) -> BSDFSample:
 
 
 def sample_at(g, wi, u_lobe, u_dir) -> BSDFSample:
-    """:func:`sample` for materials ``g`` from :func:`gather`."""
-    return _if_all_diffuse(_sample_diffuse, _sample_general, g, wi, u_lobe, u_dir)
+    """:func:`sample` for materials ``g`` from :func:`gather`, masks included."""
+    if g.opacity is None:
+        return _sample_opaque(g, wi, u_lobe, u_dir)
+    return _sample_masked(g, wi, u_lobe, u_dir)
+
+
+def _sample_opaque(g, wi, u_lobe, u_dir):
+    """:func:`sample_at` without masks."""
+    bs = _if_all_diffuse(_sample_diffuse, _sample_general, g, wi, u_lobe, u_dir)
+    if g.principled is None:
+        return bs
+    return _with_principled(lambda *a: BSDFSample(*principled.sample(*a)), g, bs, wi, u_lobe, u_dir)
+
+
+# the largest float32 below 1: a rescaled lobe uniform stays in [0, 1)
+_BELOW_ONE = float(np.nextafter(np.float32(1), np.float32(0)))
+
+
+def _sample_masked(g, wi, u_lobe, u_dir):
+    """Mitsuba 3's mask of opacity o: where u_lobe < o the nested BSDF's sample for the lobe
+    uniform u_lobe / o, its density times o (its weight f cos / pdf unchanged); else the null
+    lobe: wo = −wi, a delta sample of probability 1 − o and weight 1."""
+    o = g.opacity
+    nested = (u_lobe < o) | (o >= 1.0)
+    u = jnp.minimum(u_lobe / jnp.where(nested, o, 1.0), _BELOW_ONE)
+    bs = _sample_opaque(g, wi, u, u_dir)
+    return BSDFSample(wo=jnp.where(nested, bs.wo, -wi), weight=jnp.where(nested, bs.weight, 1.0),
+                      pdf=jnp.where(nested, bs.pdf * o, 1.0 - o), delta=bs.delta | ~nested)
 
 
 def _sample_diffuse(g, wi, u_lobe, u_dir):
@@ -681,4 +753,4 @@ def is_smooth(g):
     plastic's base), so guiding applies."""
     kind = g.kind
     return ((kind == DIFFUSE) | (kind == ROUGHCONDUCTOR) | (kind == ROUGHDIELECTRIC)
-            | (kind == PLASTIC) | (kind == ROUGHPLASTIC))
+            | (kind == PLASTIC) | (kind == ROUGHPLASTIC) | (kind == PRINCIPLED))

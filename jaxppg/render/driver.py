@@ -5,16 +5,21 @@ m·P ≤ `MAX_PATHS_PER_LAUNCH`) in one compiled call, or, when P alone exceeds 
 sample for each pixel of one tile (`jaxppg.render.tiles`); the program is compiled once per
 scene and configuration, and compile time is measured apart from render time (nothing is
 compiled inside the timed loop: each launch's key is folded in the compiled call). The loop
-waits for each launch while watching its `interrupt.Stop`.
+waits for each launch while watching its `interrupt.Stop`. On a mesh of N devices
+(`jaxppg.render.devices`) a step runs launches first … first + N − 1, one per device, each
+into the device's own film; the films are merged at the end.
 """
 import time
+from functools import partial
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import distributed, vecmath
 from ..errors import JaxppgError
 from . import film as film_ops
+from . import devices as mesh_ops
 from . import interrupt, memory
 from . import tiles as tile_ops
 from .camera import generate_rays
@@ -51,18 +56,75 @@ def path_settings(scene, nee: str) -> PathSettings:
                         nee=nee == "always")
 
 
-def _launch(arrays, settings, width, height, m, tiles, film, root, launch, tile):
-    """Launch number ``launch`` on tile ``tile``: m samples for each of its pixels."""
+def _launch(arrays, settings, width, height, m, tiles, film, root, launch, tile, active=None):
+    """Launch number ``launch`` on tile ``tile``: m samples for each of its pixels (none
+    where ``active``, traced, is False: a device with no launch left)."""
     k_jitter, k_trace = jax.random.split(tile_ops.launch_key(tiles, root, launch, tile))
     pixel = tile_ops.pixel_indices(tiles, tile, m)
     origin, direction = generate_rays(arrays.camera, width, height, pixel,
                                       vecmath.uniform(k_jitter, (2, pixel.shape[0])))
-    radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction)
-    return (film_ops.accumulate(film, radiance, first_pixel=tile * tiles.size, block=tiles.size),
+    live = None if active is None else jnp.where(active, pixel.shape[0], 0)
+    radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction, live=live)
+    count = None if active is None else jnp.where(active, m, 0)
+    return (film_ops.accumulate(film, radiance, count, first_pixel=tile * tiles.size, block=tiles.size),
             tally.rays)
 
 
 _launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4, 5))
+
+
+def _device_launches(arrays, films, root_data, first, total, settings, width, height, m, tiles):
+    """On each device of the mesh, launch ``first + d`` (d: the device's index) into its own
+    film, when it is one of the ``total`` launches of the render."""
+    launch = first + jax.lax.axis_index(mesh_ops.AXIS)
+    film, rays = _launch(arrays, settings, width, height, m, tiles, mesh_ops.local(films),
+                         jax.random.wrap_key_data(root_data), launch // tiles.count,
+                         launch % tiles.count, launch < total)
+    return mesh_ops.stacked(film), jax.lax.psum(rays, mesh_ops.AXIS)
+
+
+class _Launcher:
+    """The compiled launch step of a render: one launch on one device, or on a mesh of N
+    devices N launches at once (`jaxppg.render.devices`), each into the device's own film."""
+
+    def __init__(self, scene, settings, m, tiles, mesh, root):
+        self.mesh, self.arrays, self.root = mesh, scene.arrays, root
+        film = film_ops.empty_film(scene.width * scene.height)
+        example = (scene.arrays, settings, scene.width, scene.height, m, tiles)
+        if mesh is None:
+            self.film = film
+            self.lowered = lambda: _launch_jit.lower(*example, film, root, np.int32(0), np.int32(0))
+            return
+        self.arrays = mesh_ops.replicated(mesh, scene.arrays)
+        self.root = mesh_ops.replicated(mesh, jax.random.key_data(root))
+        self.film = mesh_ops.per_device(mesh, film)
+        static = dict(settings=settings, width=scene.width, height=scene.height, m=m, tiles=tiles)
+        step = jax.jit(mesh_ops.on_mesh(mesh, partial(_device_launches, **static),
+                                       (mesh_ops.SHARED, mesh_ops.SPLIT, mesh_ops.SHARED, mesh_ops.SHARED,
+                                        mesh_ops.SHARED), (mesh_ops.SPLIT, mesh_ops.SHARED)),
+                       donate_argnums=(1,))
+        self.lowered = lambda: step.lower(self.arrays, self.film, self.root, np.int32(0), np.int32(0))
+        self.merge = jax.jit(mesh_ops.on_mesh(mesh, lambda f: mesh_ops.merge_films(mesh_ops.local(f)),
+                                             (mesh_ops.SPLIT,), mesh_ops.SHARED))
+
+    def compile(self, stop):
+        """Compile the step (and the films' merge) in a worker thread (`interrupt.in_thread`)."""
+        def work():
+            self.compiled = self.lowered().compile()
+            if self.mesh is not None:
+                self.merged = self.merge.lower(self.film).compile()
+        interrupt.in_thread(work, stop)
+
+    def __call__(self, film, first, total, tiles):
+        """Launches ``first`` … ``first + N − 1`` of the ``total``: ``(film, rays)``."""
+        if self.mesh is None:
+            sample_batch, tile = divmod(first, tiles.count)
+            return self.compiled(self.arrays, film, self.root, np.int32(sample_batch), np.int32(tile))
+        return self.compiled(self.arrays, film, self.root, np.int32(first), np.int32(total))
+
+    def result(self, film) -> film_ops.Film:
+        """The render's film (the devices' films merged)."""
+        return film if self.mesh is None else self.merged(film)
 
 
 def sample_budget(scene, spp, seconds):
@@ -74,10 +136,11 @@ def sample_budget(scene, spp, seconds):
 
 
 def run_stats(scene, integrator, settings, samples, requested_spp, stop_reason, compile_seconds,
-              render_seconds, nee, seed, rays):
+              render_seconds, nee, seed, rays, mesh=None):
     """The stats JSON fields common to both integrators (README.md, "Rendering").
     ``samples``: samples per pixel taken ``[P]``; ``requested_spp``: the spp budget (None for
-    a time budget); ``stop_reason``: why the render ended early (None when it did not)."""
+    a time budget); ``stop_reason``: why the render ended early (None when it did not);
+    ``mesh``: the devices it ran on (`jaxppg.render.devices`; None: one)."""
     return {
         "scene": scene.description.path, "integrator": integrator, "spp": int(samples.min()),
         "spp_requested": requested_spp, "partial": stop_reason is not None,
@@ -87,7 +150,8 @@ def run_stats(scene, integrator, settings, samples, requested_spp, stop_reason, 
         "paths_per_second": float(samples.sum(dtype=np.float64)) / max(render_seconds, 1e-9),
         "device": device_name(), "nee": nee, "seed": seed, "max_depth": settings.max_depth,
         "rr_depth": settings.rr_depth, "rays": rays, "triangles": scene.num_triangles,
-        "accel": scene.arrays.accel.method,
+        "accel": scene.arrays.accel.method, "devices": mesh_ops.size(mesh),
+        "processes": jax.process_count(),
     }
 
 
@@ -96,12 +160,15 @@ def device_name() -> str:
     return f"{dev.platform}:{dev.device_kind}"
 
 
-def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=None, stop=None):
+def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=None, stop=None,
+                devices=None):
     """Render with the ``path`` integrator. Returns ``(image [H, W, 3] float32, stats, film)``.
 
     Exactly one of ``spp`` (samples per pixel) and ``seconds`` (a time budget) is used;
     with neither, the scene's sampler ``sample_count``. When ``stop`` (an
     `interrupt.Stop`) is set, the render ends with the launches completed so far.
+    ``devices``: local devices per process (default: all; `jaxppg.render.devices`); the
+    image traces the same paths on any number of them.
     """
     stop = stop if stop is not None else interrupt.Stop()
     settings = path_settings(scene, nee)
@@ -110,37 +177,40 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     m = samples_per_launch(width * height, None if seconds is not None else spp)
     tiles = tile_ops.tiles_for(width * height, m, MAX_PATHS_PER_LAUNCH)
     memory.check_fits(scene, memory.path_bytes(width * height, m * tiles.size))
-    film = film_ops.empty_film(width * height)
-    root = jax.random.key(seed)
+    mesh = mesh_ops.mesh(devices)
+    launcher = _Launcher(scene, settings, m, tiles, mesh, jax.random.key(seed))
+    film = launcher.film
+    # the launches of an spp budget (m divides it); a time budget launches until it is spent
+    total = 2 ** 31 - 1 if seconds is not None else spp // m * tiles.count
 
     t0 = time.perf_counter()
-    compiled = interrupt.in_thread(lambda: _launch_jit.lower(
-        scene.arrays, settings, width, height, m, tiles, film, root, np.int32(0), np.int32(0)).compile(), stop)
+    launcher.compile(stop)
     compile_seconds = time.perf_counter() - t0
 
     bar = progress if progress is not None else Progress(spp, seconds)
     t0 = time.perf_counter()
     launches, rays = 0, []
-    while not stop:
-        sample_batch, tile = divmod(launches, tiles.count)
-        if seconds is None and sample_batch * m >= spp:
+    while not distributed.agree(bool(stop)):
+        if launches >= total:
             break
-        if seconds is not None and launches > 0 and time.perf_counter() - t0 >= seconds:
+        if distributed.agree(seconds is not None and launches > 0 and time.perf_counter() - t0 >= seconds):
             break
-        launched, launch_rays = compiled(scene.arrays, film, root, np.int32(sample_batch), np.int32(tile))
-        if not interrupt.wait(launched.samples, stop):
+        launched, launch_rays = launcher(film, launches, total, tiles)
+        if not interrupt.wait(launched.samples, distributed.own_stop(stop)):
             break
         film = launched
         rays.append(launch_rays)
-        launches += 1
+        launches = min(launches + mesh_ops.size(mesh), total)
         bar.update(launches // tiles.count * m)
     if launches == 0:
         raise interrupt.NothingRendered(stop.reason)
+    film = launcher.result(film)
+    jax.block_until_ready(film)
     render_seconds = time.perf_counter() - t0
     bar.close()
-    samples = np.asarray(film.samples)
+    samples = mesh_ops.fetch(film.samples)
     stats = run_stats(scene, "path", settings, samples, spp, stop.reason, compile_seconds,
-                      render_seconds, nee, seed, int(sum(int(r) for r in rays)))
-    image = np.asarray(film_ops.to_image(film_ops.mean(film), width, height))
-    stats["rejected_samples"] = int(film.rejected)
+                      render_seconds, nee, seed, int(sum(int(mesh_ops.fetch(r)) for r in rays)), mesh)
+    image = film_ops.to_image(mesh_ops.fetch(film.mean), width, height)
+    stats["rejected_samples"] = int(mesh_ops.fetch(film.rejected))
     return image, stats, film

@@ -58,7 +58,7 @@ def smith_g1(v, m, alpha, beckmann):
                G1 = (3.535 a + 2.181 a²) / (1 + 2.276 a + 2.577 a²) for a < 1.6, else 1.
     """
     xy2 = alpha * alpha * (v[0] * v[0] + v[1] * v[1])
-    tan2 = xy2 / jnp.maximum(v[2] * v[2], 1e-30)
+    tan2 = xy2 / jnp.maximum(v[2] * v[2], np.finfo(np.float32).tiny)
     a = 1.0 / jnp.sqrt(jnp.maximum(tan2, 1e-30))
     g_beckmann = jnp.where(a >= 1.6, 1.0,
                            (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a))

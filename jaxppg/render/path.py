@@ -6,6 +6,12 @@ heuristic when NEE is on), next-event estimation with one shadow ray (the only w
 point, spot and directional lights: their samples have MIS weight 1), direction sampling,
 and Russian roulette from depth ``rr_depth`` on.
 
+In a scene with absorbing media (``volpath``, `jaxppg.render.media`) each path also carries
+the medium it is in: every segment it travels inside one, NEE's shadow segment included,
+multiplies its throughput by the medium's transmittance exp(−σ_t t), and a surface of a
+shape with media switches it as Mitsuba's ``target_medium`` does. Without media the state
+has no medium and the program is the plain path tracer's.
+
 Depth semantics are Mitsuba 3's: ``max_depth`` counts path segments, so 1 renders only
 directly visible emitters, 2 adds direct illumination, -1 is unbounded. ``hide_emitters``
 hides what camera rays see directly, also as in Mitsuba 3: the environment is black to them,
@@ -25,7 +31,7 @@ import jax.numpy as jnp
 
 from .. import vecmath
 from ..guiding import mixture, records
-from . import bsdf, lights, texture
+from . import bsdf, lights, media as media_ops, texture
 from .geometry import closest_hit, occluded, offset_floor, shadow_ray, spawn, surface
 
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
@@ -69,6 +75,7 @@ class _State(NamedTuple):
     tally: Tally
     records: Optional[records.VertexRecords]
     index: Optional[jnp.ndarray] = None   # [N] uint32 path ids (RNG counter); None: 0..N-1
+    medium: Optional[jnp.ndarray] = None  # [N] int32 medium the path is in; None: no media
 
 
 def _uniforms(seed, depth, index, dims):
@@ -155,6 +162,10 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     s = vecmath.once(surface, scene, hit, state.origin, d)
     keep = _keeps_records(settings, guide)
     nee_on = settings.nee if guide is None else (settings.nee & guide.nee_on)
+    media = scene.media
+    beta = state.throughput     # β at the hit: the segment's transmittance included
+    if media is not None:
+        beta = beta * vecmath.once(media_ops.transmittance, media, state.medium, hit.t)
 
     # Emission found by the sampled direction: a hit area light, or the environment on a miss.
     show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
@@ -171,7 +182,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     # with vertex records, what a bounce finds feeds both the radiance and the records'
     # credit: computed once (else XLA recomputes it inside the credit's scatter operand)
     shared = vecmath.once if keep else (lambda fn, *a: fn(*a))
-    found = shared(_found, state.alive & show, state.throughput, w_emit, emitted)
+    found = shared(_found, state.alive & show, beta, w_emit, emitted)
     radiance = state.radiance + found
 
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
@@ -195,7 +206,11 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
         visible = usable & ~occluded(scene, shadow_origin, shadow_direction,
                                      jnp.where(usable, tmax, 0.0))
         rays = rays + jnp.sum(usable, dtype=jnp.int32)
-        direct = shared(_direct, visible, state.throughput, f, em.radiance,
+        beta_light = beta
+        if media is not None:    # the shadow segment runs in the medium on the light's side
+            towards = media_ops.after_surface(media, s.prim, s.ng, em.direction, state.medium)
+            beta_light = beta * vecmath.once(media_ops.transmittance, media, towards, em.distance)
+        direct = shared(_direct, visible, beta_light, f, em.radiance,
                         vecmath.once(_light_weight, em.pdf, p_dir, em.delta))
         radiance = radiance + direct
     else:
@@ -206,7 +221,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     else:
         vs = vecmath.once(lambda *a: mixture.sample(guide, *a), g, leaf, frame, wi,
                           u[6], u[3], u[4:6], u[7:9])
-    throughput = state.throughput * vs.weight
+    throughput = beta * vs.weight
     tally = state.tally._replace(rays=rays)
     if guide is not None:
         counted = active & (vs.pdf > 0) & ~vs.delta
@@ -228,10 +243,12 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     survives = jnp.where(roulette, u[9] < survival, True)
     throughput = jnp.where(roulette, throughput / jnp.where(survival > 0, survival, 1.0), throughput)
     alive = active & survives & (vecmath.max3(throughput) > 0)
+    medium = None if media is None else media_ops.after_surface(media, s.prim, s.ng, vs.direction,
+                                                                 state.medium)
     return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction, floor), direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
                   prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=state.records,
-                  index=state.index), bounce
+                  index=state.index, medium=medium), bounce
 
 
 def _keeps_records(settings: PathSettings, guide) -> bool:
@@ -250,11 +267,16 @@ def _plain_bounce(scene, settings, guide, key, state: _State) -> _State:
 def _compact(state: _State) -> _State:
     """The same paths, live ones first (a stable partition of the lanes by ``alive``)."""
     perm = vecmath.live_first(state.alive)
-    return state._replace(**{f: vecmath.take(getattr(state, f), perm) for f in _LANE_FIELDS})
+    return state._replace(**{f: vecmath.take(getattr(state, f), perm) for f in _lane_fields(state)})
 
 
 _LANE_FIELDS = ("origin", "direction", "throughput", "radiance", "alive", "prev_pdf",
-                "prev_delta", "index")
+                "prev_delta", "index", "medium")
+
+
+def _lane_fields(state: _State):
+    """The per-lane fields that ``state`` has (``medium`` only in scenes with media)."""
+    return tuple(f for f in _LANE_FIELDS if getattr(state, f) is not None)
 
 
 def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
@@ -270,25 +292,26 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
     n = state.alive.shape[0]
     count = n // CHUNK
     live = jnp.sum(state.alive, dtype=jnp.int32)
+    fields = _lane_fields(state)
 
     def chunk(c, carry):
         tally, rec, new = carry
         lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
-                 for f in _LANE_FIELDS}
+                 for f in fields}
         sub = state._replace(tally=tally, records=None, **lanes)
 
         def traced(sub, rec):
             out, bounce = _bounce(scene, settings, guide, key, sub)
             if bounce is not None:
                 rec = records.add_bounce(rec, bounce, c * CHUNK)
-            return out.tally, rec, {f: getattr(out, f) for f in _LANE_FIELDS}
+            return out.tally, rec, {f: getattr(out, f) for f in fields}
 
         tally, rec, out = jax.lax.cond(c * CHUNK < live, traced,
                                        lambda sub, rec: (sub.tally, rec, lanes), sub, rec)
         new = {f: jax.lax.dynamic_update_slice_in_dim(new[f], out[f], c * CHUNK, axis=-1) for f in new}
         return tally, rec, new
 
-    new = {f: jnp.zeros_like(getattr(state, f)) for f in _LANE_FIELDS}
+    new = {f: jnp.zeros_like(getattr(state, f)) for f in fields}
     tally, rec, new = jax.lax.fori_loop(0, count, chunk, (state.tally, state.records, new))
     return _compact(state._replace(depth=state.depth + 1, tally=tally, records=rec, **new))
 
@@ -341,7 +364,9 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
                    prev_pdf=jnp.zeros((lanes,)),
                    prev_delta=jnp.ones((lanes,), bool), tally=_empty_tally(),
                    records=records.empty(settings.record_vertices, lanes) if keep else None,
-                   index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None)
+                   index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None,
+                   medium=None if scene.media is None else media_ops.camera_media(scene.media,
+                                                                                  lanes))
     if chunked:
         step = lambda st: _compacted_bounce(scene, settings, guide, key, st)
     else:

@@ -1,4 +1,4 @@
-"""The scene on the device: triangles in BVH order, materials, emitters and the camera.
+"""The scene on the device: triangles in BVH order, materials, emitters, the camera, media.
 
 `build_scene` turns the host-side `SceneDescription` of `jaxppg.scene` into a `Scene`:
 a pytree of device arrays (`Scene.arrays`, passed into jitted code) plus the static settings
@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import accel
 from . import analytic, bsdf, camera, lights, texture
+from .media import Media, pack as pack_media
 
 
 class Triangles(NamedTuple):
@@ -37,6 +38,7 @@ class SceneArrays(NamedTuple):
     analytic: analytic.Analytic | None
     lights: lights.Lights
     camera: camera.Camera
+    media: Media | None = None
 
 
 @dataclass(frozen=True)
@@ -145,5 +147,6 @@ def build_scene(description, accelerator="auto") -> Scene:
                          analytic=analytic.pack(shapes, len(order)) if shapes else None,
                          lights=lights.make_lights(area, radiance, d.env_radiance, radius,
                                                    d.delta_lights, d.env_map),
-                         camera=camera.make_camera(d.camera))
+                         camera=camera.make_camera(d.camera),
+                         media=pack_media(d.media, order, len(emitter)))
     return Scene(description=description, arrays=arrays, bbox_min=bbox_min, bbox_max=bbox_max)

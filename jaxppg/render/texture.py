@@ -11,6 +11,11 @@ A texture is looked up at the hit point's uv, first mapped by its ``to_uv`` affi
   per ``wrap_mode``: ``repeat`` (i mod W), ``mirror`` (the image reflected at its edges)
   or ``clamp``.
 
+A scalar parameter (a roughness, an opacity) reads a texture as Mitsuba 3's ``eval_1``: a
+bitmap's luminance, a checkerboard's colour as its channel mean, with the two colours trading
+places (``color1`` where the fractional parts are both above 1/2 or both not), as Mitsuba
+3.9's checkerboard ``eval_1`` selects them.
+
 `Texture` is the host-side description; `pack` lays out every texture of a scene in one
 device table (`Textures`) and `apply` replaces the gathered material rows of textured
 parameters by their lookups.
@@ -26,8 +31,10 @@ from .. import vecmath
 
 BITMAP, CHECKERBOARD = 0, 1
 WRAP_MODES = ("repeat", "mirror", "clamp")
-# the material rows a texture can replace, in the order of `Textures.slots`
-SLOTS = ("reflectance", "transmittance", "diffuse")
+# the material rows a texture can replace, in the order of `Textures.slots`: colours, then
+# scalars with the range Mitsuba 3 clamps them to (a roughness's floor, an opacity's [0, 1])
+SLOTS = ("reflectance", "transmittance", "diffuse", "alpha", "opacity")
+SCALAR_RANGE = {"alpha": (1e-4, np.inf), "opacity": (0.0, 1.0)}
 LUMINANCE = (0.212671, 0.715160, 0.072169)
 
 
@@ -55,7 +62,7 @@ class Texture:
 
 class Textures(NamedTuple):
     """All textures of a scene on the device (K textures, M materials)."""
-    slots: jnp.ndarray    # int32 [3, M]: texture of each material's `SLOTS` row, −1 for none
+    slots: jnp.ndarray    # int32 [5, M]: texture of each material's `SLOTS` row, −1 for none
     kind: jnp.ndarray     # int32 [K]
     to_uv: jnp.ndarray    # float32 [6, K]: a11 a12 b1 a21 a22 b2
     size: jnp.ndarray     # int32 [2, K]: a bitmap's width and height
@@ -102,12 +109,28 @@ def _wrap(i, n, mode):
 
 def evaluate(t: Textures, tid, uv):
     """``[3, N]``: textures ``tid [N]`` (≥ 0) at ``uv [2, N]`` (see the module docstring)."""
+    first, colors, bitmap, checker = _lookups(t, tid, uv)
+    return jnp.where(checker, jnp.where(first, colors[:3], colors[3:]), bitmap)
+
+
+def evaluate_1(t: Textures, tid, uv):
+    """``[N]``: textures ``tid [N]`` at ``uv [2, N]`` as scalars (Mitsuba's ``eval_1``, see
+    the module docstring)."""
+    first, colors, bitmap, checker = _lookups(t, tid, uv)
+    means = jnp.mean(colors.reshape(2, 3, -1), axis=1)
+    luminance = sum(w * c for w, c in zip(LUMINANCE, bitmap))
+    return jnp.where(checker, jnp.where(first, means[1], means[0]), luminance)
+
+
+def _lookups(t: Textures, tid, uv):
+    """``(first, colors [6, N], bitmap [3, N], checker)``: where a checkerboard's ``color0``
+    is seen (as `evaluate` selects), both colours, the bilinear or nearest bitmap lookup, and
+    which textures are checkerboards."""
     a = vecmath.take(t.to_uv, tid)
     u = a[0] * uv[0] + a[1] * uv[1] + a[2]
     v = a[3] * uv[0] + a[4] * uv[1] + a[5]
     above_u, above_v = (u - jnp.floor(u)) > 0.5, (v - jnp.floor(v)) > 0.5
     colors = vecmath.take(t.colors, tid)
-    checker = jnp.where(above_u == above_v, colors[:3], colors[3:])
 
     width, height = vecmath.take(t.size, tid)
     nearest, wrap, offset = (vecmath.take(a, tid) for a in (t.nearest, t.wrap, t.offset))
@@ -122,7 +145,7 @@ def evaluate(t: Textures, tid, uv):
         return vecmath.take(t.texels, offset + j * width + i)
     bitmap = ((1 - fx) * (1 - fy) * texel(0, 0) + fx * (1 - fy) * texel(1, 0)
               + (1 - fx) * fy * texel(0, 1) + fx * fy * texel(1, 1))
-    return jnp.where(vecmath.take(t.kind, tid) == CHECKERBOARD, checker, bitmap)
+    return above_u == above_v, colors, bitmap, vecmath.take(t.kind, tid) == CHECKERBOARD
 
 
 def uv_at(uvs, prim, b1, b2):
@@ -136,13 +159,20 @@ def uv_at(uvs, prim, b1, b2):
 def apply(t: Textures, g, uv, tint):
     """The gathered materials ``g`` (`bsdf.gather`) with each textured row replaced by its
     lookup at ``uv``; ``tint(g, rho)`` turns a plastic's diffuse reflectance ρ_d into the
-    ``diffuse`` row it holds (`bsdf.plastic_tint`). A row that no lane textures is not
-    looked up (checked at run time)."""
+    ``diffuse`` row it holds (`bsdf.plastic_tint`); scalar rows are clamped to
+    `SCALAR_RANGE`. A row that no lane textures is not looked up (checked at run time)."""
     slots = vecmath.take(t.slots, g.index)
     rows = {}
     for k, name in enumerate(SLOTS):
+        if getattr(g, name) is None:       # no mask in the scene: no opacity row
+            continue
+
         def looked_up(g, uv, tid, name=name):
-            value = evaluate(t, jnp.maximum(tid, 0), uv)
+            tid_ok = jnp.maximum(tid, 0)
+            if name in SCALAR_RANGE:
+                value = jnp.clip(evaluate_1(t, tid_ok, uv), *SCALAR_RANGE[name])
+            else:
+                value = evaluate(t, tid_ok, uv)
             value = tint(g, value) if name == "diffuse" else value
             return jnp.where(tid >= 0, value, getattr(g, name))
         rows[name] = jax.lax.cond(jnp.any(slots[k] >= 0), looked_up,

@@ -20,8 +20,16 @@ The supported subset, with Mitsuba 3's names, defaults and meaning:
   768, ``height`` 576; ``rfilter`` ``box``, ``tent`` (``radius`` 1) or ``gaussian``
   (``stddev`` 0.5, the default), see `jaxppg.render.camera.PixelFilter`) and sampler
   ``independent`` (``sample_count`` 4);
-- integrators ``path`` (``max_depth`` −1, ``rr_depth`` 5, ``hide_emitters`` false) and
-  ``guided_path`` (parameters kept as given).
+- integrators ``path`` (``max_depth`` −1, ``rr_depth`` 5, ``hide_emitters`` false),
+  ``volpath`` (the same three) and ``guided_path`` (parameters kept as given);
+- media ``homogeneous`` that only absorb (``albedo`` 0; ``sigma_t`` 1 and ``scale`` 1, where
+  ``sigma_t`` is a float, a uniform spectrum or an rgb in [0, 1], as Mitsuba 3's RGB variants
+  require; ``sample_emitters`` and ``has_spectral_extinction`` true), top-level with an ``id``
+  or nested, as a shape's ``interior``/``exterior`` (``<ref name=... id=...>`` or
+  ``<medium name=...>``) or the sensor's; ``volpath`` renders them (`MediaDescription`).
+  The ``path`` and ``guided_path`` integrators ignore media, as Mitsuba 3's ``path`` does
+  (with a warning); ``volpath`` refuses scattering media and the BSDFs with a null lobe
+  (``thindielectric``, ``mask``), through which its shadow rays pass.
 
 Anything else raises :class:`jaxppg.errors.SceneError` naming ``file:line: <element>``;
 harmless substitutions (a pixel filter with negative lobes, another sampler) are warnings,
@@ -40,7 +48,7 @@ import numpy as np
 from ..render import analytic
 from ..render.bsdf import make_material
 from ..render.camera import PixelFilter
-from . import ply, serialized, shapes, transform
+from . import ply, serialized, shapes, spectra, transform
 from .textures import load_texture, read_image_parameter
 from .document import read_document
 from .xml import PROPERTY_TAGS, Context, Properties, parse_float
@@ -49,8 +57,7 @@ from .xml import PROPERTY_TAGS, Context, Properties, parse_float
 ANALYTIC = ("sphere", "disk")
 # sRGB of the flat spectrum of value 1: the row sums of the XYZ → linear sRGB matrix
 # (IEC 61966-2-1), what Mitsuba 3's RGB variants give a uniform emitter spectrum
-UNIFORM_SPECTRUM_RGB = np.array([3.240479 - 1.537150 - 0.498535, -0.969256 + 1.875991 + 0.041556,
-                                 0.055648 - 0.204043 + 1.057311])
+UNIFORM_SPECTRUM_RGB = spectra.XYZ_TO_SRGB.sum(axis=1)
 # Mitsuba 3's reconstruction filters that jaxppg renders with the box
 NEGATIVE_LOBED_FILTERS = ("lanczos", "mitchell", "catmullrom")
 # mesh file readers by shape type (``serialized`` also takes a ``shape_index``)
@@ -101,6 +108,19 @@ class EnvMapDescription:
 
 
 @dataclass
+class MediaDescription:
+    """The absorbing media that a ``volpath`` scene's shapes and sensor are in:
+    ``sigma_t`` [M, 3] the extinction σ_t · scale of each; ``triangles`` [T, 2] and
+    ``analytic`` [A, 2] (int32) the indices of the interior and exterior medium of each
+    triangle's and analytic shape's shape (−1: none given, vacuum); ``sensor`` the medium
+    the camera is in (`jaxppg.render.media` renders them)."""
+    sigma_t: np.ndarray
+    triangles: np.ndarray
+    analytic: np.ndarray
+    sensor: int = -1
+
+
+@dataclass
 class SceneDescription:
     """World-space triangles ([T, 3] float32 each), materials, emitters (radiance as given,
     float64: ``area_radiance`` [E, 3], ``delta_lights``, and at most one environment:
@@ -110,7 +130,8 @@ class SceneDescription:
     ``si.n``, ``flip_normals`` included); ``n0..n2`` are unit shading normals; ``uv``
     [T, 3, 2] the corners' texture coordinates; an area emitter emits along the
     +shading-normal side only. ``analytic`` lists the spheres and disks as
-    ``(kind, to_world, flip_normals, material, emitter)`` (`render.analytic`).
+    ``(kind, to_world, flip_normals, material, emitter)`` (`render.analytic`). ``media`` is
+    None unless ``volpath`` renders media.
     """
     path: str
     p0: np.ndarray
@@ -131,6 +152,7 @@ class SceneDescription:
     delta_lights: list = field(default_factory=list)   # [DeltaLightDescription]
     analytic: list = field(default_factory=list)
     env_map: EnvMapDescription | None = None
+    media: MediaDescription | None = None
 
 
 DELTA_LIGHTS = ("point", "spot", "directional")
@@ -185,6 +207,10 @@ class _Loader:
         self.bsdfs, self.bsdf_index = [], {}   # material list and id(node) -> index
         self.tris, self.material, self.emitter, self.area_radiance = [], [], [], []
         self.analytic = []       # (kind, to_world, flip_normals, material, emitter)
+        self.parsed_media = {}   # id(node) -> (sigma_t [3], SceneError refusing it or None)
+        self.media, self.medium_index = [], {}   # used media (node, sigma_t, refusal), id -> index
+        self.shape_media, self.analytic_media = [], []   # (interior, exterior) per triangle / shape
+        self.sensor_medium, self.sensor_near = -1, None   # medium index; (near_clip, element)
 
     def error(self, node, message):
         return self.ctx.error(node, message)
@@ -286,13 +312,14 @@ class _Loader:
 
     # --- shapes and emitters ------------------------------------------------------------
     def _radiance(self, node, props, name="radiance"):
-        """An emitter's colour: an ``<rgb>`` or ``<float>`` as given; a uniform ``<spectrum>``
-        of value v, as Mitsuba 3's RGB variants read it for an emitter, v · M_XYZ→sRGB (1, 1, 1)
-        (a flat spectrum is not white in sRGB, whose white point is D65)."""
+        """An emitter's colour: an ``<rgb>`` or ``<float>`` as given; a ``<spectrum>`` as
+        Mitsuba 3's RGB variants read it for an emitter: one value v as v · M_XYZ→sRGB (1, 1, 1)
+        (a flat spectrum is not white in sRGB, whose white point is D65), wavelength:value
+        samples by `spectra.SampledSpectrum.emitted` (no D65, negative channels clamped)."""
         value = props.get(name, "spectrum", 1.0)
         rgb = np.broadcast_to(np.asarray(value, np.float64), (3,))
         if name in props and props.line_of(name).tag == "spectrum":
-            rgb = rgb * UNIFORM_SPECTRUM_RGB
+            rgb = value.emitted() if isinstance(value, tuple) else rgb * UNIFORM_SPECTRUM_RGB
         if np.any(rgb < 0):
             raise self.error(props.line_of(name), f"'{name}' must not be negative, got {value}")
         return rgb
@@ -301,14 +328,15 @@ class _Loader:
         self._check_attrs(node)
         kind = node.attrs["type"]
         props = Properties(node, self.ctx)
-        bsdf_nodes, emitters = [], []
+        bsdf_nodes, emitters, media = [], [], []
         for child in node.children:
             if child.tag in PROPERTY_TAGS:
                 continue
-            if child.tag == "bsdf":
-                bsdf_nodes.append(child)
-            elif child.tag == "ref":
-                bsdf_nodes.append(self._resolve(child))
+            target = self._resolve(child, ("bsdf", "medium")) if child.tag == "ref" else child
+            if target.tag == "bsdf":
+                bsdf_nodes.append(target)
+            elif target.tag == "medium":
+                media.append((child, target))
             elif child.tag == "emitter":
                 emitters.append(child)
             else:
@@ -329,12 +357,146 @@ class _Loader:
         if emitters:
             emitter_index = self._area_emitter(emitters[0], area)
         bsdf = self._index(bsdf_nodes[0] if bsdf_nodes else None, emitting=bool(emitters))
+        sides = self._shape_media(media)
         if kind in ANALYTIC:
             self.analytic.append(shape + (bsdf, emitter_index))
+            self.analytic_media.append(sides)
             return
         self.tris.append(tris)
+        self.shape_media.append(np.tile(np.array(sides, np.int32), (len(tris), 1)))
         self.material.append(np.full(len(tris), bsdf, np.int32))
         self.emitter.append(np.full(len(tris), emitter_index, np.int32))
+
+    # --- media ----------------------------------------------------------------------------
+    def _shape_media(self, children):
+        """``(interior, exterior)`` medium indices (−1: none) of a shape's medium ``children``,
+        each ``(element, <medium>)``: a nested medium or a ``<ref>``, named by its side."""
+        sides = {}
+        for child, target in children:
+            name = child.attrs.get("name")
+            if name not in ("interior", "exterior"):
+                raise self.error(child, "a shape's medium needs name=\"interior\" or "
+                                        "name=\"exterior\"")
+            if name in sides:
+                raise self.error(child, f"a shape takes at most one {name} medium")
+            sides[name] = self._medium_index(target)
+        return sides.get("interior", -1), sides.get("exterior", -1)
+
+    def _medium_index(self, node):
+        """The index of the ``<medium>`` ``node`` among the media in use."""
+        key = id(node)
+        if key not in self.medium_index:
+            self.medium_index[key] = len(self.media)
+            self.media.append((node, *self._medium(node)))
+        return self.medium_index[key]
+
+    def _medium(self, node):
+        """``(sigma_t [3], refusal)`` of a ``<medium>``: a ``homogeneous`` one's σ_t · scale,
+        with Mitsuba 3's parameters and defaults, and the `SceneError` that ``volpath`` raises
+        for a medium it cannot render (one that scatters, another type, a phase function or a
+        volume), else None. The other integrators ignore media, so that error waits."""
+        key = id(node)
+        if key in self.parsed_media:
+            return self.parsed_media[key]
+        self._check_attrs(node)
+        kind = node.attrs["type"]
+        refusal = None
+        if kind != "homogeneous":
+            refusal = self.error(node, f"unsupported medium type '{kind}' (only 'homogeneous' "
+                                       "media that absorb, albedo 0)")
+            self.parsed_media[key] = None, refusal
+            return None, refusal
+        for child in node.children:
+            if child.tag == "phase":
+                refusal = refusal or self.error(child, "a phase function belongs to a scattering "
+                                                       "medium; jaxppg renders absorbing media "
+                                                       "only (albedo 0), without one")
+            elif child.tag == "volume":
+                refusal = refusal or self.error(child, "a volume (spatially varying sigma_t or "
+                                                       "albedo) is not supported: give a float, "
+                                                       "spectrum or rgb")
+            elif child.tag not in PROPERTY_TAGS:
+                raise self._unsupported_child(child)
+        props = Properties(node, self.ctx)
+        sigma_t = self._medium_colour(props, "sigma_t", 1.0)
+        albedo = self._medium_colour(props, "albedo", 0.75)
+        scale = props.get("scale", "float", 1.0)
+        if scale < 0:
+            raise self.error(props.line_of("scale"), f"'scale' must not be negative, got {scale}")
+        props.get("sample_emitters", "bool", True)   # NEE at scattering events: none here
+        spectral = props.get("has_spectral_extinction", "bool", True)
+        props.check_unused()
+        extinction = sigma_t * scale
+        if refusal is None and np.any(albedo != 0):
+            given = "albedo" in props
+            refusal = self.error(props.line_of("albedo"), "the medium scatters (albedo "
+                                 f"{tuple(albedo) if given else '0.75, the default'}); jaxppg "
+                                 "renders absorbing media only: give albedo 0")
+        if refusal is None and not spectral and np.ptp(extinction) > 0:
+            refusal = self.error(props.line_of("has_spectral_extinction"),
+                                 "has_spectral_extinction false with a coloured sigma_t: "
+                                 "Mitsuba 3's volpath then averages the channels' "
+                                 "transmittances along each path, which jaxppg does not "
+                                 "render (give a grey sigma_t, or leave it true)")
+        self.parsed_media[key] = extinction, refusal
+        return extinction, refusal
+
+    def _medium_colour(self, props, name, default):
+        """A medium's ``sigma_t`` or ``albedo`` [3]: a float or uniform spectrum (every channel,
+        not negative) or an rgb in [0, 1] (Mitsuba 3's RGB variants refuse others)."""
+        value = props.get(name, "spectrum", default)
+        rgb = np.broadcast_to(np.asarray(value, np.float64), (3,))
+        where = props.line_of(name)
+        if name in props and where.tag == "rgb" and not np.all((rgb >= 0) & (rgb <= 1)):
+            raise self.error(where, f"'{name}' as an rgb must lie in [0, 1], as in Mitsuba 3's "
+                                    f"RGB variants, got {value} (use 'scale' for denser media)")
+        if np.any(rgb < 0):
+            raise self.error(where, f"'{name}' must not be negative, got {value}")
+        return rgb
+
+    def _media(self, integrator, node):
+        """The `MediaDescription` of the media in use under ``volpath`` (None without any);
+        the integrator element ``node`` is named where ``volpath`` meets what it cannot render."""
+        if integrator.type == "volpath":
+            null = next((m for m in self.bsdfs if m.kind == "thindielectric" or m.masked), None)
+            if null is not None:
+                name = "mask" if null.masked else null.kind
+                raise self.error(node, f"volpath with a '{name}' BSDF is not supported: Mitsuba "
+                                       "3's volpath passes shadow rays through its null lobe and "
+                                       "does not count that lobe's events as path depth (use "
+                                       "the path integrator)")
+        if not self.media:
+            return None
+        if integrator.type != "volpath":
+            self.ctx.warn(self.media[0][0], f"the '{integrator.type}' integrator ignores media, "
+                                            "as Mitsuba 3's 'path' does: the scene renders "
+                                            "without them (integrator 'volpath' renders them)")
+            return None
+        for medium, sigma_t, refusal in self.media:
+            if refusal is not None:
+                raise refusal
+            if np.any(sigma_t == 0):
+                self.ctx.warn(medium, "sigma_t is 0 in a channel: a path that escapes from this "
+                                      "medium to the environment keeps that channel, where "
+                                      "Mitsuba 3's volpath gives NaN (0 · ∞)",
+                              kind="media with a channel of sigma_t 0")
+        if integrator.params["hide_emitters"] and self.sensor_medium >= 0:
+            raise self.error(node, "hide_emitters with the sensor inside a medium is not "
+                                   "supported (Mitsuba 3's volpath attenuates a camera ray only "
+                                   "up to the first emitter it hides)")
+        if self.sensor_medium >= 0:
+            near, where = self.sensor_near
+            depth = float(np.max(self.media[self.sensor_medium][1])) * near
+            if depth > 1e-4:
+                self.ctx.warn(where, "the sensor is inside a medium: jaxppg attenuates camera "
+                                     "rays from the camera, Mitsuba 3 from its near_clip plane "
+                                     f"({near:g} away), which makes Mitsuba's image up to "
+                                     f"{math.expm1(depth):.2%} brighter")
+        return MediaDescription(
+            sigma_t=np.array([m[1] for m in self.media], np.float64),
+            triangles=np.concatenate(self.shape_media or [np.zeros((0, 2), np.int32)]),
+            analytic=np.array(self.analytic_media, np.int32).reshape(-1, 2),
+            sensor=self.sensor_medium)
 
     def _area_emitter(self, em, area):
         """The index into ``area_radiance`` of the area emitter ``em`` of a shape of ``area``."""
@@ -592,9 +754,15 @@ class _Loader:
         if node.attrs["type"] != "perspective":
             raise self.error(node, f"unsupported sensor type '{node.attrs['type']}' "
                                    "(only perspective)")
-        children = self._children(node, {"film", "sampler"})
+        children = self._children(node, {"film", "sampler", "medium", "ref"})
         width, height, pixel_filter = self._film(children.get("film"))
         spp = self._sampler(children.get("sampler"))
+        if "medium" in children and "ref" in children:
+            raise self.error(children["ref"], "a sensor takes at most one medium")
+        medium = children.get("medium") or (self._resolve(children["ref"], ("medium",))
+                                            if "ref" in children else None)
+        if medium is not None:
+            self.sensor_medium = self._medium_index(medium)
         props = Properties(node, self.ctx)
         to_world = props.transform("to_world")
         if not transform.orthonormality_error(to_world) <= 1e-3:
@@ -606,6 +774,7 @@ class _Loader:
                              f"±{shapes.WORLD_LIMIT:g}")
         fov, axis = self._field_of_view(props)
         near = props.get("near_clip", "float", 0.01)
+        self.sensor_near = near, props.line_of("near_clip")
         far = props.get("far_clip", "float", 1e4)
         if not 0 < near < far:
             raise self.error(node, f"need 0 < near_clip < far_clip, got {near}, {far}")
@@ -652,9 +821,9 @@ class _Loader:
         kind = node.attrs["type"]
         if kind == "guided_path":
             return IntegratorDescription(kind, props.raw())
-        if kind != "path":
+        if kind not in ("path", "volpath"):
             raise self.error(node, f"unsupported integrator type '{kind}' "
-                                   "(supported: path, guided_path)")
+                                   "(supported: path, volpath, guided_path)")
         params = {"max_depth": props.get("max_depth", "int", -1),
                   "rr_depth": props.get("rr_depth", "int", 5),
                   "hide_emitters": props.get("hide_emitters", "bool", False)}
@@ -679,6 +848,8 @@ class _Loader:
                 self._material(node)    # validated even when unused, as Mitsuba does
             elif tag == "texture":
                 self._texture(node)
+            elif tag == "medium":
+                self._medium(node)      # its parameters checked even when unused
             elif tag == "emitter" and node.attrs.get("type") in DELTA_LIGHTS:
                 delta_lights.append(self._delta_light(node))
             elif tag == "emitter":
@@ -702,6 +873,7 @@ class _Loader:
             raise self.error(integrators[1], "more than one <integrator>")
         camera, spp = self._sensor(sensors[0])
         integrator = self._integrator(integrators[0] if integrators else None)
+        media = self._media(integrator, integrators[0] if integrators else None)
 
         env_radiance, env_map = env or (None, None)
 
@@ -718,4 +890,4 @@ class _Loader:
             bsdfs=self.bsdfs,
             area_radiance=np.array(self.area_radiance, np.float64).reshape(-1, 3),
             env_radiance=env_radiance, camera=camera, spp=spp, integrator=integrator,
-            delta_lights=delta_lights, analytic=self.analytic, env_map=env_map)
+            delta_lights=delta_lights, analytic=self.analytic, env_map=env_map, media=media)

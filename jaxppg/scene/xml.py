@@ -10,6 +10,7 @@
   into a Python value; :class:`Properties` hands those values to a plugin and reports any
   parameter the plugin did not use, like Mitsuba's "unreferenced property" error.
 """
+import os
 import re
 import warnings
 from dataclasses import dataclass, field
@@ -18,7 +19,8 @@ from xml.parsers import expat
 import numpy as np
 
 from ..errors import SceneError
-from . import transform
+from . import spectra, transform
+from .resolver import FileResolver
 
 PROPERTY_TAGS = {"integer", "float", "boolean", "string", "rgb", "spectrum", "point", "vector",
                  "transform"}
@@ -274,10 +276,13 @@ def property_value(node: Node, ctx: Context):
     """The Python value of a property element.
 
     ``integer`` → int, ``float`` → float, ``boolean`` → bool, ``string`` → str,
-    ``rgb`` → (r, g, b) (one number means grey), ``spectrum`` → float (constant spectra only),
+    ``rgb`` → (r, g, b) (one number means grey), ``spectrum`` → float (one value) or
+    `spectra.SampledSpectrum` (wavelength:value pairs or a file, see :func:`spectrum_value`),
     ``point``/``vector`` → (x, y, z), ``transform`` → float64 [4, 4] matrix.
     """
     tag = node.tag
+    if tag == "spectrum":
+        return spectrum_value(node, ctx)
     if tag == "transform":
         _attrs(node, ctx)
         return parse_transform(node, ctx)
@@ -312,15 +317,53 @@ def property_value(node: Node, ctx: Context):
         if len(v) != 3:
             raise ctx.error(node, f"an rgb value needs 1 or 3 numbers, got {len(v)}")
         return tuple(v)
-    if tag == "spectrum":
-        if ":" in text:
-            raise ctx.error(node, "only constant spectra (a single value) are supported, "
-                                  "not wavelength:value lists")
-        v = parse_floats(text, node, ctx)
-        if len(v) != 1:
-            raise ctx.error(node, "only constant spectra (a single value) are supported")
-        return v[0]
     raise ctx.error(node, f"unknown property tag <{tag}>")
+
+
+def spectrum_value(node: Node, ctx: Context):
+    """A ``<spectrum>``, given as Mitsuba 3 takes it by exactly one of ``value`` and
+    ``filename``: one number (a float), wavelength:value pairs separated by commas or spaces,
+    or a spectrum file (`spectra.read_spd`) found beside the file of the element or in the
+    working directory; pairs and files give a `spectra.SampledSpectrum`."""
+    _attrs(node, ctx, optional=("value", "filename"))
+    if node.children:
+        raise ctx.error(node, "a property element has no children")
+    text, filename = node.attrs.get("value", ""), node.attrs.get("filename", "")
+    if bool(text) == bool(filename):
+        raise ctx.error(node, "a <spectrum> needs either a \"value\" or a \"filename\" "
+                              "attribute (not both)")
+    if filename:
+        resolver = FileResolver([os.path.dirname(node.file), os.getcwd()])
+        path = resolver.resolve(filename)
+        if not os.path.isfile(path):
+            raise ctx.error(node, f"spectrum file \"{filename}\" not found (searched "
+                                  f"{resolver.describe()})")
+        try:
+            wavelengths, values = spectra.read_spd(path)
+        except OSError as e:
+            raise ctx.error(node, f"cannot read spectrum file \"{filename}\": "
+                                  f"{e.strerror or e}") from None
+        except ValueError as e:
+            raise ctx.error(node, f"spectrum file \"{filename}\", {e}") from None
+    else:
+        tokens = [t for t in re.split(r"[,\s]+", text.strip()) if t]
+        if len(tokens) == 1 and ":" not in tokens[0]:
+            return parse_float(tokens[0], node, ctx)
+        wavelengths, values = [], []
+        for token in tokens:
+            pair = [part for part in token.split(":") if part]
+            if len(pair) != 2:
+                raise ctx.error(node, f"invalid spectrum entry \"{token}\" (expected one value "
+                                      "or wavelength:value pairs)")
+            wavelengths.append(pair[0])
+            values.append(pair[1])
+    try:
+        return spectra.SampledSpectrum(
+            [parse_float(w, node, ctx, "wavelength") for w in wavelengths],
+            [parse_float(v, node, ctx) for v in values],
+            unbounded=node.attrs.get("name") in spectra.UNBOUNDED_PARAMETERS)
+    except ValueError as e:
+        raise ctx.error(node, str(e)) from None
 
 
 class Properties:

@@ -1,5 +1,6 @@
-"""Writes the bundled scenes' textures: ``tiles.png`` (8-bit sRGB) and ``bands.exr``
-(linear float). Run from anywhere: ``python scenes/textures/make_textures.py``."""
+"""Writes the bundled scenes' textures: ``tiles.png`` (8-bit sRGB), ``bands.exr`` (linear
+float) and ``leaves.png`` (an 8-bit grey opacity mask). Run from anywhere:
+``python scenes/textures/make_textures.py``."""
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,27 @@ def bands(width=96, height=48):
     return (sea + (sand - sea) * wave[..., None]).astype(np.float32)
 
 
+def leaves(size=128, count=90, seed=3):
+    """Opacity of a canopy of leaves: ``count`` pointed ellipses of random place, size and
+    angle (a fixed seed), opaque (255) inside with a soft one-texel rim, open (0) between."""
+    rng = np.random.default_rng(seed)
+    y, x = (np.mgrid[0:size, 0:size] + 0.5) / size
+    opacity = np.zeros((size, size))
+    for cx, cy, length, angle in zip(rng.random(count), rng.random(count),
+                                     rng.uniform(0.06, 0.14, count), rng.uniform(0, np.pi, count)):
+        # the leaf on a repeating texture: distances to the nearest copy of its centre
+        dx, dy = (x - cx + 0.5) % 1 - 0.5, (y - cy + 0.5) % 1 - 0.5
+        along = dx * np.cos(angle) + dy * np.sin(angle)
+        across = -dx * np.sin(angle) + dy * np.cos(angle)
+        t = np.clip(np.abs(along) / length, 0, 1)
+        half_width = 0.4 * length * np.sqrt(1 - t * t) * (1 - 0.5 * t)   # pointed at the tips
+        inside = np.clip((half_width - np.abs(across)) * size + 0.5, 0, 1)
+        opacity = np.maximum(opacity, np.where(np.abs(along) < length, inside, 0))
+    return np.round(255 * opacity).astype(np.uint8)
+
+
 if __name__ == "__main__":
+    Image.fromarray(leaves(), "L").save(HERE / "leaves.png")
     Image.fromarray(tiles(), "RGB").save(HERE / "tiles.png")
     OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
                  {"RGB": bands()}).write(str(HERE / "bands.exr"))
