@@ -288,7 +288,7 @@ def test_rgb_sigma_t_beyond_one_is_refused_by_mitsuba_too(tmp_path):
 
 def test_sensor_medium_errors(tmp_path):
     two = SENSOR.replace("MEDIUM", '<ref id="ink"/>\n' + NESTED_INK)
-    expect_error(write_scene(tmp_path, VOLPATH + INK, sensor=two), '<ref id="ink"',
-                 "at most one medium")
+    expect_error(write_scene(tmp_path, VOLPATH + INK, sensor=two), '<medium',
+                 "more than one <medium>")
     hidden = VOLPATH.replace("/>", '><boolean name="hide_emitters" value="true"/></integrator>')
     expect_error(write_scene(tmp_path, hidden + INK, sensor=IN_INK), "volpath", "hide_emitters")

@@ -543,6 +543,30 @@ def test_ids_and_refs(tmp_path):
         '<ref id="c"', "expected a <bsdf>")
 
 
+def test_declared_emitter_film_and_sampler_by_reference(tmp_path, mi):
+    """An area emitter, a film and a sampler declared at the top level with an id and used
+    by ``<ref>`` (as Mitsuba's own example scenes do): the shapes that reference the emitter
+    emit, the sensor takes the film and sampler; Mitsuba 3 reads the same scene alike."""
+    sensor = """<sensor type="perspective"><float name="fov" value="45"/>
+    <ref id="frame"/><ref id="sampler"/></sensor>"""
+    body = """<film type="hdrfilm" id="frame"><integer name="width" value="20"/>
+    <integer name="height" value="10"/><rfilter type="box"/></film>
+<sampler type="independent" id="sampler"><integer name="sample_count" value="7"/></sampler>
+<emitter type="area" id="lamp"><rgb name="radiance" value="4, 5, 6"/></emitter>
+<shape type="rectangle"><ref id="lamp"/></shape>
+<shape type="cube"/>"""
+    path = write_scene(tmp_path, body, sensor=sensor)
+    d = load_quiet(path)
+    assert (d.camera.width, d.camera.height, d.spp) == (20, 10, 7)
+    np.testing.assert_allclose(d.area_radiance, [[4, 5, 6]])
+    assert (d.emitter == 0).sum() == 2 and (d.emitter == -1).sum() == 12
+    scene = mi.load_file(str(path))
+    assert len(scene.emitters()) == 1 and list(scene.sensors()[0].film().size()) == [20, 10]
+    assert scene.sensors()[0].sampler().sample_count() == 7
+    bad(tmp_path, '<emitter type="point" id="p"/>\n<shape type="cube"><ref id="p"/></shape>',
+        '<emitter type="point"', "only 'area'")
+
+
 def test_circular_bsdf_reference(tmp_path):
     bad(tmp_path, '<bsdf type="twosided" id="loop">\n<ref id="loop"/></bsdf>', 'id="loop">',
         "circular BSDF reference")

@@ -235,6 +235,9 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
     ``mask`` takes one BSDF and an ``opacity`` (float, rgb meaning its channel mean, or a
     texture; default 0.5, clipped to [0, 1] as in Mitsuba 3) and returns it with that opacity.
     """
+    if type_name not in _ALLOWED:
+        raise ValueError(f"unsupported BSDF type '{type_name}' "
+                         f"(supported: {', '.join(_ALLOWED)})")
     props, textures = _textured(type_name, props)
     material = _make_material(type_name, props, nested)
     return replace(material, textures=material.textures + textures)
@@ -242,9 +245,6 @@ def make_material(type_name: str, props: dict, nested: list) -> Material:
 
 def _make_material(type_name, props, nested):
     """`make_material` with plain values in ``props``."""
-    if type_name not in _ALLOWED:
-        raise ValueError(f"unsupported BSDF type '{type_name}' "
-                         f"(supported: {', '.join(_ALLOWED)})")
     for name in props:
         if name not in _ALLOWED[type_name]:
             raise ValueError(f"{type_name}: unsupported parameter '{name}'")

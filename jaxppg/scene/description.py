@@ -195,6 +195,16 @@ def focal_length_fov(millimetres):
     return math.degrees(2 * math.atan(math.hypot(36, 24) / (2 * millimetres)))
 
 
+def _declaration(node) -> bool:
+    """Whether a top-level ``node`` only declares, by its id, what a ``<ref>`` elsewhere
+    uses, as Mitsuba 3 reads it: an area emitter (attached to the shapes that reference it),
+    a sensor's film or sampler."""
+    if "id" not in node.attrs:
+        return False
+    return node.tag in ("film", "sampler") or (node.tag == "emitter"
+                                               and node.attrs.get("type") == "area")
+
+
 class _Loader:
     def __init__(self, ctx, defaults):
         self.path, self.ctx = ctx.path, ctx
@@ -332,13 +342,14 @@ class _Loader:
         for child in node.children:
             if child.tag in PROPERTY_TAGS:
                 continue
-            target = self._resolve(child, ("bsdf", "medium")) if child.tag == "ref" else child
+            target = (self._resolve(child, ("bsdf", "medium", "emitter")) if child.tag == "ref"
+                      else child)
             if target.tag == "bsdf":
                 bsdf_nodes.append(target)
             elif target.tag == "medium":
                 media.append((child, target))
-            elif child.tag == "emitter":
-                emitters.append(child)
+            elif target.tag == "emitter":
+                emitters.append(target)
             else:
                 raise self._unsupported_child(child)
         if len(bsdf_nodes) > 1:
@@ -674,10 +685,14 @@ class _Loader:
 
     # --- sensor, film, sampler, integrator -------------------------------------------------
     def _children(self, node, allowed):
+        """The plugin children of ``node`` by tag, at most one each; a ``<ref>`` stands for
+        the element it names, which must be of an ``allowed`` tag."""
         found = {}
         for child in node.children:
             if child.tag in PROPERTY_TAGS:
                 continue
+            if child.tag == "ref" and allowed:
+                child = self._resolve(child, tuple(sorted(allowed)))
             if child.tag not in allowed:
                 raise self._unsupported_child(child)
             if child.tag in found:
@@ -754,13 +769,10 @@ class _Loader:
         if node.attrs["type"] != "perspective":
             raise self.error(node, f"unsupported sensor type '{node.attrs['type']}' "
                                    "(only perspective)")
-        children = self._children(node, {"film", "sampler", "medium", "ref"})
+        children = self._children(node, {"film", "sampler", "medium"})
         width, height, pixel_filter = self._film(children.get("film"))
         spp = self._sampler(children.get("sampler"))
-        if "medium" in children and "ref" in children:
-            raise self.error(children["ref"], "a sensor takes at most one medium")
-        medium = children.get("medium") or (self._resolve(children["ref"], ("medium",))
-                                            if "ref" in children else None)
+        medium = children.get("medium")
         if medium is not None:
             self.sensor_medium = self._medium_index(medium)
         props = Properties(node, self.ctx)
@@ -850,6 +862,8 @@ class _Loader:
                 self._texture(node)
             elif tag == "medium":
                 self._medium(node)      # its parameters checked even when unused
+            elif _declaration(node):
+                continue                # read where a <ref> uses it, as Mitsuba 3 does
             elif tag == "emitter" and node.attrs.get("type") in DELTA_LIGHTS:
                 delta_lights.append(self._delta_light(node))
             elif tag == "emitter":
