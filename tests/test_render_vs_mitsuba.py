@@ -35,7 +35,7 @@ CASES = {
     ("textured-spheres", "never"): (8192, True),    # the sun: se 0.29 % at 4096
     # the sun under the canopy is found by BSDF sampling alone
     ("pergola", "always"): (8192, True),
-    ("pergola", "never"): (16384, True),
+    ("pergola", "never"): (32768, True),        # se 0.34 % at 16384
 }
 
 
