@@ -156,13 +156,14 @@ def counter_uniforms(seed, counters, index):
     return (bits >> 8).astype(jnp.float32) * (2.0 ** -24)
 
 
-def uniform(key, shape):
+def uniform(key, shape, ids=None):
     """``shape = (C, N)`` uniforms in [0, 1) from a JAX key: `counter_uniforms` seeded by the
-    key's bits, counters 1..C, lane ids 0..N−1 (for the large arrays ``jax.random.uniform``
-    would fill by threefry)."""
+    key's bits, counters 1..C, lane ids ``ids [N]`` (uint32; default 0..N−1) (for the large
+    arrays ``jax.random.uniform`` would fill by threefry)."""
     rows, lanes = shape
+    ids = jnp.arange(lanes, dtype=jnp.uint32) if ids is None else ids
     return counter_uniforms(jax.random.bits(key, dtype=jnp.uint32), jnp.arange(1, rows + 1, dtype=jnp.uint32),
-                            jnp.arange(lanes, dtype=jnp.uint32))
+                            ids)
 
 
 def sincos_2pi(u):

@@ -20,12 +20,13 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # a lit floor seen from above: the smallest scene worth rendering (compiles fastest)
 TINY = """<scene version="3.0.0">
+  <default name="res" value="16"/>
   <integrator type="path"><integer name="max_depth" value="3"/></integrator>
   <sensor type="perspective">
     <float name="fov" value="60"/>
     <transform name="to_world"><lookat origin="0, 1, 3" target="0, 0, 0" up="0, 1, 0"/></transform>
     <sampler type="independent"><integer name="sample_count" value="4"/></sampler>
-    <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/>
+    <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
       <rfilter type="box"/></film>
   </sensor>
   <shape type="rectangle">
@@ -90,6 +91,63 @@ def test_path_on_four_devices_traces_the_paths_of_one(tmp_path):
     assert scale > 0
     np.testing.assert_allclose(r["four"], r["one"], rtol=1e-5, atol=1e-6 * scale)
     np.testing.assert_allclose(r["m2_four"], r["m2_one"], rtol=1e-4, atol=1e-5 * r["m2_one"].max())
+
+
+@pytest.mark.parametrize("tile", [0, 2])
+def test_the_pieces_of_a_launch_are_its_paths(tile):
+    """Cut into 4 pieces, a launch's lanes are the same (pixel, path id) pairs as the whole
+    launch's, each once, and each piece's pixels are the block it writes."""
+    from jaxppg.render import tiles as tile_ops
+    tiles = tile_ops.Tiles(pixels=1000, size=96)
+    whole = tile_ops.launch_lanes(tiles, tile, 3)
+    pairs = {(int(p), i) for i, p in enumerate(np.asarray(whole.pixel))}
+    assert whole.ids is None and len(pairs) == 3 * 96
+    cut = set()
+    for piece in range(4):
+        lanes = tile_ops.launch_lanes(tiles, tile, 3, pieces=4, piece=piece)
+        pixel, ids = np.asarray(lanes.pixel), np.asarray(lanes.ids)
+        first = int(lanes.first_pixel)
+        assert lanes.block == 24 and set(pixel) == set(range(first, first + 24))
+        cut |= set(zip(pixel.tolist(), ids.tolist()))
+    assert cut == pairs
+    assert tile_ops.pieces_for(tiles, 4) == 4 and tile_ops.pieces_for(tiles, 5) == 1
+
+
+def test_launch_steps_cut_only_the_launches_left_over():
+    from jaxppg.render.driver import launch_steps
+    assert list(launch_steps(6, 4, 4)) == [(0, False), (4, True), (5, True)]
+    assert list(launch_steps(6, 4, 1)) == [(0, False), (4, False)]
+    assert list(launch_steps(1, 4, 4)) == [(0, True)]
+    assert list(launch_steps(3, 1, 1)) == [(0, False), (1, False), (2, False)]
+
+
+def test_a_single_launch_is_shared_by_the_devices(tmp_path):
+    """An image whose budget is one launch: on 4 devices each traces a quarter of its
+    pixels (16 × 16), and the image is the one-device image; a 15 × 15 image, whose 225
+    pixels 4 does not divide, is traced whole by one device, with the same result."""
+    r = run_forced(tmp_path, """
+        import jax
+        from jaxppg.render import interrupt, tiles as tile_ops
+        out = {}
+        scene = jaxppg.load_scene(SCENE)
+        tiles = tile_ops.tiles_for(256, 4, driver.MAX_PATHS_PER_LAUNCH)
+        launcher = driver._Launcher(scene, driver.path_settings(scene, "always"), 4, tiles,
+                                    driver.mesh_ops.mesh(4), jax.random.key(5), 1)
+        launcher.compile(interrupt.Stop())
+        film, _ = launcher(launcher.film, 0, 1, tiles, True)
+        out["device_samples"] = np.asarray(film.samples)
+        for res in (16, 15):
+            scene = jaxppg.load_scene(SCENE, res=str(res))
+            one, s1, _ = driver.render_path(scene, spp=4, seed=5, devices=1)
+            four, s4, film = driver.render_path(scene, spp=4, seed=5, devices=4)
+            out.update({f"one{res}": one, f"four{res}": four, f"rays{res}": [s1["rays"], s4["rays"]]})
+        np.savez(OUT, **out)
+    """)
+    quarters = np.repeat(np.eye(4, dtype=int), 64, axis=1) * 4      # device d: pixels 64d … 64d + 63
+    np.testing.assert_array_equal(r["device_samples"], quarters)
+    for res in (16, 15):
+        assert r[f"rays{res}"][0] == r[f"rays{res}"][1]
+        np.testing.assert_allclose(r[f"four{res}"], r[f"one{res}"], rtol=1e-5, atol=1e-6 * r[f"one{res}"].max())
 
 
 def test_devices_reach_the_renderer_and_bad_counts_are_refused(monkeypatch):
@@ -177,9 +235,9 @@ def test_records_of_all_devices_train_as_one_batch(tmp_path):
 
 @pytest.mark.slow
 def test_guided_render_on_four_devices(tmp_path):
-    """ppg on 4 devices against 1 (same seed): the first iteration (one pass, traced by the
-    first device) records the same statistical weight and learns the same tree size; the
-    final images agree within the block-mean test."""
+    """ppg on 4 devices against 1 (same seed): the first iteration (one pass, cut into four
+    pieces that trace the one-device pass's paths) records the same statistical weight and
+    learns the same tree size; the final images agree within the block-mean test."""
     r = run_forced(tmp_path, """
         from jaxppg.guiding import integrator, parameters
         scene = jaxppg.load_scene(SCENE)

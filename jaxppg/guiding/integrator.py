@@ -19,7 +19,8 @@ NEE: `never`, `always`, or `kickstart` (on for the first 128 spp; records made w
 get statistical weight ½).
 
 Several devices (`jaxppg.render.devices`): a step's passes are split over the devices
-(`split_passes`), every device traces with the same, replicated tree and α, and the records
+(`split_passes`: each device traces them all on its piece of the pixels where the device
+count divides the tiles, else its share of the passes), every device traces with the same, replicated tree and α, and the records
 of all devices train them as one batch (`_train_on_devices`). The D-tree statistics are
 reduced (``sum``: a psum of the building sums and weights, a fixed 16 B per D-tree node and
 pool, 8 MB at the default capacity) rather than gathered (``gather``: 14 words per record
@@ -128,39 +129,45 @@ def _train_on_devices(tree, data, key, built, params: GuidingParameters, reducti
 
 
 def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, width, height, spp,
-                  tree, key, built, nee_on, live=None, tables=None, tiles=None, tile=0):
-    """``spp`` guided samples for each pixel of tile ``tile`` of ``tiles`` (default: one
-    tile, the whole image), the first ``live`` paths of them when given:
-    ``(radiance [3, spp·B], Tally, records)``; ``tables``: the tree's
-    `sdtree.sampling_tables` (computed here when not given)."""
-    tiles = tiles or tile_ops.Tiles(width * height, width * height)
-    pixel = tile_ops.pixel_indices(tiles, tile, spp)
+                  tree, key, built, nee_on, live=None, tables=None, lanes=None):
+    """``spp`` guided samples for each pixel of ``lanes`` (a `tiles.Lanes`; default: the
+    whole image), the first ``live`` paths of them when given: ``(radiance [3, spp·B],
+    Tally, records)``; ``tables``: the tree's `sdtree.sampling_tables` (computed here when
+    not given)."""
+    if lanes is None:
+        lanes = tile_ops.launch_lanes(tile_ops.Tiles(width * height, width * height), 0, spp)
     k_jitter, k_trace = jax.random.split(key)
-    origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      vecmath.uniform(k_jitter, (2, pixel.shape[0])))
+    origin, direction = generate_rays(arrays.camera, width, height, lanes.pixel,
+                                      vecmath.uniform(k_jitter, (2, lanes.pixel.shape[0]), lanes.ids))
     guide = make_guide(tree, selection_probabilities(tree, params), built, nee_on, tables)
-    return trace(arrays, settings, k_trace, origin, direction, guide, live)
+    return trace(arrays, settings, k_trace, origin, direction, guide, live, lanes.ids)
 
 
 def _passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes, tiles,
-            tree, tables, film, root, first_pass, count, tile, built, nee_on, record_weight, train=_train):
+            tree, tables, film, root, first_pass, count, tile, built, nee_on, record_weight, train=_train,
+            pieces=1, piece=0):
     """The first ``count`` (≤ ``passes``, traced) passes of a batch on tile ``tile`` of
-    ``tiles``, sppPerPass paths per pixel each, traced with the guide as one compacted
-    wavefront, with the key `tiles.launch_key`(root, first_pass, tile) (first_pass: the
-    number of passes done before). ``tables``: the tree's `sdtree.sampling_tables` (the
-    sampling trees change only in refine and build, so an iteration computes them once for
-    all its calls). In a learning iteration (``settings.record_vertices > 0``) their vertex
-    records train the tree (``train``: `_train`, or on a mesh `_train_on_devices`).
-    Returns the tree, the film, the batch's `Tally` and the number of records rejected."""
+    ``tiles`` (or on its piece ``piece`` of ``pieces``: `tiles.launch_lanes`), sppPerPass
+    paths per pixel each, traced with the guide as one compacted wavefront, with the key
+    `tiles.launch_key`(root, first_pass, tile) (first_pass: the number of passes done
+    before). ``tables``: the tree's `sdtree.sampling_tables` (the sampling trees change only
+    in refine and build, so an iteration computes them once for all its calls). In a
+    learning iteration (``settings.record_vertices > 0``) their vertex records train the
+    tree (``train``: `_train`, or on a mesh `_train_on_devices`; the pieces of a batch splat
+    with keys of their own). Returns the tree, the film, the batch's `Tally` and the number
+    of records rejected."""
     m = params.spp_per_pass
     k_trace, k_splat = jax.random.split(tile_ops.launch_key(tiles, root, first_pass, tile))
+    if pieces > 1:
+        k_splat = jax.random.fold_in(k_splat, piece)
+    lanes = tile_ops.launch_lanes(tiles, tile, passes * m, pieces, piece)
     radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
-                                         k_trace, built, nee_on, live=count * m * tiles.size,
-                                         tables=tables, tiles=tiles, tile=tile)
+                                         k_trace, built, nee_on, live=count * m * lanes.block,
+                                         tables=tables, lanes=lanes)
     rejected = jnp.int32(0)
     if rec is not None:
         tree, rejected = train(tree, training_data(rec, record_weight), k_splat, built, params)
-    film = film_ops.accumulate(film, radiance, count * m, first_pixel=tile * tiles.size, block=tiles.size)
+    film = film_ops.accumulate(film, radiance, count * m, first_pixel=lanes.first_pixel, block=lanes.block)
     return tree, film, tally, rejected
 
 
@@ -170,31 +177,37 @@ render_passes = jax.jit(_passes, static_argnums=(1, 2, 3, 4, 5, 6), donate_argna
 
 
 def _device_passes(arrays, tree, tables, films, root_data, first_pass, count, tile, built, nee_on,
-                   record_weight, reduction, **static):
-    """`_passes` on each device of a mesh: device d traces ``count[d]`` passes from
-    ``first_pass[d]`` into its own film; the records of all devices train the replicated
-    tree together (`_train_on_devices` with ``reduction``); the tallies are summed."""
+                   record_weight, reduction, pieces, **static):
+    """`_passes` on each device of a mesh, into its own film: device d traces ``count[d]``
+    passes from ``first_pass[d]`` (``pieces`` 1), or piece d of them (``pieces`` = the
+    devices); the records of all devices train the replicated tree together
+    (`_train_on_devices` with ``reduction``); the tallies are summed."""
+    piece = jax.lax.axis_index(mesh_ops.AXIS) if pieces > 1 else 0
     tree, film, tally, rejected = _passes(
         arrays, static["settings"], static["params"], static["width"], static["height"],
         static["passes"], static["tiles"], tree, tables, mesh_ops.local(films),
         jax.random.wrap_key_data(root_data), first_pass[0], count[0], tile, built, nee_on,
-        record_weight, train=partial(_train_on_devices, reduction=reduction))
+        record_weight, train=partial(_train_on_devices, reduction=reduction), pieces=pieces, piece=piece)
     tally = jax.tree.map(lambda a: jax.lax.psum(a, mesh_ops.AXIS), tally)
     return tree, mesh_ops.stacked(film), tally, rejected
 
 
-def _devices_passes_jit(mesh, reduction, settings, params, width, height, passes, tiles):
+def _devices_passes_jit(mesh, reduction, pieces, settings, params, width, height, passes, tiles):
     """`_device_passes` on ``mesh``, jitted (tree and films donated)."""
     shared, split = mesh_ops.SHARED, mesh_ops.SPLIT
-    fn = partial(_device_passes, reduction=reduction, settings=settings, params=params, width=width,
-                 height=height, passes=passes, tiles=tiles)
+    fn = partial(_device_passes, reduction=reduction, pieces=pieces, settings=settings, params=params,
+                 width=width, height=height, passes=passes, tiles=tiles)
     return jax.jit(mesh_ops.on_mesh(mesh, fn, (shared, shared, shared, split, shared, split, split) + (shared,) * 4,
                                     (shared, split, shared, shared)), donate_argnums=(1, 3))
 
 
-def split_passes(step: int, devices: int):
-    """A step of ``step`` passes over the devices: ``(first [N], count [N])``, device d
-    taking ⌈step / N⌉ consecutive passes from d·⌈step / N⌉ on (the last ones fewer or none)."""
+def split_passes(step: int, devices: int, pieces: int):
+    """A step of ``step`` passes over the devices: ``(first [N], count [N])``. Cut into
+    pieces (``pieces`` = N), every device traces all of them on its piece of the pixels;
+    else device d takes ⌈step / N⌉ consecutive passes from d·⌈step / N⌉ on (the last ones
+    fewer or none)."""
+    if pieces > 1:
+        return np.zeros(devices, np.int32), np.full(devices, step, np.int32)
     share = -(-step // devices)
     first = np.arange(devices, dtype=np.int32) * share
     return first, np.clip(step - first, 0, share).astype(np.int32)
@@ -250,6 +263,8 @@ class _Compiled:
         self.scene, self.settings, self.params = scene, settings, params
         self.mesh, self.reduction = mesh, reduction
         self.arrays, self.root = scene.arrays, root
+        # a mesh's devices trace the pieces of every batch when they divide its tiles
+        self.pieces = 1 if mesh is None else min(tile_ops.pieces_for(t, mesh.size) for t in tiles.values())
         if mesh is not None:
             self.arrays = mesh_ops.replicated(mesh, scene.arrays)
             self.root = mesh_ops.replicated(mesh, jax.random.key_data(root))
@@ -312,16 +327,17 @@ class _Compiled:
         mesh: `_device_passes`)."""
         settings = self.settings if learning else self.settings._replace(record_vertices=0)
         scene, (tree, film) = self.scene, self.example
-        static = (settings, self.params, scene.width, scene.height, self.size[learning], self.tiles[learning])
+        static = (settings, self.params, scene.width, scene.height, self.size[learning] * self.pieces,
+                  self.tiles[learning])
         tables = mesh_ops.shapes_like(jax.eval_shape(sdtree.sampling_tables, tree), tree)
         flags = (np.bool_(False), np.bool_(False), np.float32(1.0))
         if self.mesh is None:
             return self._ahead(("passes", learning), lambda: render_passes.lower(
                 scene.arrays, *static, tree, tables, film, self.root,
                 np.int32(0), np.int32(1), np.int32(0), *flags))
-        first, count = (mesh_ops.split_array(self.mesh, a) for a in split_passes(1, self.mesh.size))
+        first, count = (mesh_ops.split_array(self.mesh, a) for a in split_passes(1, self.mesh.size, self.pieces))
         return self._ahead(("passes", learning), lambda: _devices_passes_jit(
-            self.mesh, self.reduction, *static).lower(
+            self.mesh, self.reduction, self.pieces, *static).lower(
                 self.arrays, tree, tables, self.empty_film(), self.root, first, count, np.int32(0), *flags))
 
     def run_passes(self, learning, tree, tables, film, done_passes, step, tile, built, nee_on, record_weight):
@@ -331,7 +347,7 @@ class _Compiled:
         if self.mesh is None:
             return self.passes(learning)(self.arrays, tree, tables, film, self.root, np.int32(done_passes),
                                          np.int32(step), np.int32(tile), *flags)
-        first, count = split_passes(step, self.mesh.size)
+        first, count = split_passes(step, self.mesh.size, self.pieces)
         first, count = (mesh_ops.split_array(self.mesh, a) for a in (first + done_passes, count))
         return self.passes(learning)(self.arrays, tree, tables, film, self.root, first, count,
                                      np.int32(tile), *flags)

@@ -7,7 +7,8 @@ scene and configuration, and compile time is measured apart from render time (no
 compiled inside the timed loop: each launch's key is folded in the compiled call). The loop
 waits for each launch while watching its `interrupt.Stop`. On a mesh of N devices
 (`jaxppg.render.devices`) a step runs launches first … first + N − 1, one per device, each
-into the device's own film; the films are merged at the end.
+into the device's own film, and the launches left at the end (fewer than N) each run cut
+into N pieces of pixels (`tiles.launch_lanes`); the films are merged at the end.
 """
 import time
 from functools import partial
@@ -56,71 +57,102 @@ def path_settings(scene, nee: str) -> PathSettings:
                         nee=nee == "always")
 
 
-def _launch(arrays, settings, width, height, m, tiles, film, root, launch, tile, active=None):
-    """Launch number ``launch`` on tile ``tile``: m samples for each of its pixels (none
-    where ``active``, traced, is False: a device with no launch left)."""
+def _launch(arrays, settings, width, height, m, tiles, film, root, launch, tile, active=None,
+            pieces=1, piece=0):
+    """Launch number ``launch`` on tile ``tile``: m samples for each of its pixels, or for
+    those of its piece ``piece`` of ``pieces`` (`tiles.launch_lanes`); none where ``active``,
+    traced, is False (a device with no launch left)."""
     k_jitter, k_trace = jax.random.split(tile_ops.launch_key(tiles, root, launch, tile))
-    pixel = tile_ops.pixel_indices(tiles, tile, m)
-    origin, direction = generate_rays(arrays.camera, width, height, pixel,
-                                      vecmath.uniform(k_jitter, (2, pixel.shape[0])))
-    live = None if active is None else jnp.where(active, pixel.shape[0], 0)
-    radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction, live=live)
+    lanes = tile_ops.launch_lanes(tiles, tile, m, pieces, piece)
+    n = lanes.pixel.shape[0]
+    origin, direction = generate_rays(arrays.camera, width, height, lanes.pixel,
+                                      vecmath.uniform(k_jitter, (2, n), lanes.ids))
+    live = None if active is None else jnp.where(active, n, 0)
+    radiance, tally, _ = trace(arrays, settings, k_trace, origin, direction, live=live, ids=lanes.ids)
     count = None if active is None else jnp.where(active, m, 0)
-    return (film_ops.accumulate(film, radiance, count, first_pixel=tile * tiles.size, block=tiles.size),
+    return (film_ops.accumulate(film, radiance, count, first_pixel=lanes.first_pixel, block=lanes.block),
             tally.rays)
 
 
 _launch_jit = jax.jit(_launch, static_argnums=(1, 2, 3, 4, 5))
 
 
-def _device_launches(arrays, films, root_data, first, total, settings, width, height, m, tiles):
-    """On each device of the mesh, launch ``first + d`` (d: the device's index) into its own
-    film, when it is one of the ``total`` launches of the render."""
-    launch = first + jax.lax.axis_index(mesh_ops.AXIS)
+def _device_launches(arrays, films, root_data, first, total, settings, width, height, m, tiles, pieces):
+    """On each device of the mesh (index d), into its own film: launch ``first + d`` when it
+    is one of the ``total`` launches of the render (``pieces`` 1), or piece d of launch
+    ``first`` (``pieces`` = the devices)."""
+    d = jax.lax.axis_index(mesh_ops.AXIS)
+    launch = first + d if pieces == 1 else first
     film, rays = _launch(arrays, settings, width, height, m, tiles, mesh_ops.local(films),
                          jax.random.wrap_key_data(root_data), launch // tiles.count,
-                         launch % tiles.count, launch < total)
+                         launch % tiles.count, launch < total, pieces, d if pieces > 1 else 0)
     return mesh_ops.stacked(film), jax.lax.psum(rays, mesh_ops.AXIS)
+
+
+def launch_steps(total: int, devices: int, pieces: int):
+    """The steps of a render of ``total`` launches on ``devices`` devices: ``(first, split)``
+    pairs, a step running launches first … first + N − 1 (one per device), or, while fewer
+    launches than devices are left and the launch can be cut (``pieces`` > 1), launch
+    ``first`` split over all of them."""
+    first = 0
+    while first < total:
+        split = pieces > 1 and total - first < devices
+        yield first, split
+        first += 1 if split else devices
 
 
 class _Launcher:
     """The compiled launch step of a render: one launch on one device, or on a mesh of N
-    devices N launches at once (`jaxppg.render.devices`), each into the device's own film."""
+    devices N launches at once (`jaxppg.render.devices`), each into the device's own film;
+    when fewer than N of its ``total`` launches are left at the end, one launch cut into N
+    pieces (`launch_steps`)."""
 
-    def __init__(self, scene, settings, m, tiles, mesh, root):
-        self.mesh, self.arrays, self.root = mesh, scene.arrays, root
+    def __init__(self, scene, settings, m, tiles, mesh, root, total):
+        self.mesh, self.arrays, self.root, self.pieces = mesh, scene.arrays, root, 1
         film = film_ops.empty_film(scene.width * scene.height)
         example = (scene.arrays, settings, scene.width, scene.height, m, tiles)
         if mesh is None:
             self.film = film
-            self.lowered = lambda: _launch_jit.lower(*example, film, root, np.int32(0), np.int32(0))
+            self.lowered = {False: lambda: _launch_jit.lower(*example, film, root, np.int32(0), np.int32(0))}
             return
         self.arrays = mesh_ops.replicated(mesh, scene.arrays)
         self.root = mesh_ops.replicated(mesh, jax.random.key_data(root))
         self.film = mesh_ops.per_device(mesh, film)
+        self.pieces = tile_ops.pieces_for(tiles, mesh.size)
         static = dict(settings=settings, width=scene.width, height=scene.height, m=m, tiles=tiles)
-        step = jax.jit(mesh_ops.on_mesh(mesh, partial(_device_launches, **static),
-                                       (mesh_ops.SHARED, mesh_ops.SPLIT, mesh_ops.SHARED, mesh_ops.SHARED,
-                                        mesh_ops.SHARED), (mesh_ops.SPLIT, mesh_ops.SHARED)),
-                       donate_argnums=(1,))
-        self.lowered = lambda: step.lower(self.arrays, self.film, self.root, np.int32(0), np.int32(0))
+
+        def step(pieces):
+            return jax.jit(mesh_ops.on_mesh(mesh, partial(_device_launches, pieces=pieces, **static),
+                                            (mesh_ops.SHARED, mesh_ops.SPLIT, mesh_ops.SHARED, mesh_ops.SHARED,
+                                             mesh_ops.SHARED), (mesh_ops.SPLIT, mesh_ops.SHARED)),
+                           donate_argnums=(1,))
+
+        arguments = (self.arrays, self.film, self.root, np.int32(0), np.int32(0))
+        self.lowered = {False: lambda: step(1).lower(*arguments)}
+        if self.pieces > 1 and total % mesh.size:
+            self.lowered[True] = lambda: step(self.pieces).lower(*arguments)
         self.merge = jax.jit(mesh_ops.on_mesh(mesh, lambda f: mesh_ops.merge_films(mesh_ops.local(f)),
                                              (mesh_ops.SPLIT,), mesh_ops.SHARED))
 
     def compile(self, stop):
-        """Compile the step (and the films' merge) in a worker thread (`interrupt.in_thread`)."""
+        """Compile the steps (and the films' merge) in a worker thread (`interrupt.in_thread`)."""
         def work():
-            self.compiled = self.lowered().compile()
+            self.compiled = {split: lowered().compile() for split, lowered in self.lowered.items()}
             if self.mesh is not None:
                 self.merged = self.merge.lower(self.film).compile()
         interrupt.in_thread(work, stop)
 
-    def __call__(self, film, first, total, tiles):
-        """Launches ``first`` … ``first + N − 1`` of the ``total``: ``(film, rays)``."""
+    def steps(self, total):
+        """The render's `launch_steps`."""
+        return launch_steps(total, mesh_ops.size(self.mesh), self.pieces)
+
+    def __call__(self, film, first, total, tiles, split):
+        """Launches ``first`` … ``first + N − 1`` of the ``total``, or launch ``first`` in
+        pieces (``split``): ``(film, rays)``."""
         if self.mesh is None:
             sample_batch, tile = divmod(first, tiles.count)
-            return self.compiled(self.arrays, film, self.root, np.int32(sample_batch), np.int32(tile))
-        return self.compiled(self.arrays, film, self.root, np.int32(first), np.int32(total))
+            return self.compiled[False](self.arrays, film, self.root, np.int32(sample_batch), np.int32(tile))
+        return self.compiled[split](self.arrays, film, self.root, np.int32(first), np.int32(total))
 
     def result(self, film) -> film_ops.Film:
         """The render's film (the devices' films merged)."""
@@ -178,10 +210,10 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     tiles = tile_ops.tiles_for(width * height, m, MAX_PATHS_PER_LAUNCH)
     memory.check_fits(scene, memory.path_bytes(width * height, m * tiles.size))
     mesh = mesh_ops.mesh(devices)
-    launcher = _Launcher(scene, settings, m, tiles, mesh, jax.random.key(seed))
-    film = launcher.film
     # the launches of an spp budget (m divides it); a time budget launches until it is spent
     total = 2 ** 31 - 1 if seconds is not None else spp // m * tiles.count
+    launcher = _Launcher(scene, settings, m, tiles, mesh, jax.random.key(seed), total)
+    film = launcher.film
 
     t0 = time.perf_counter()
     launcher.compile(stop)
@@ -190,17 +222,17 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     bar = progress if progress is not None else Progress(spp, seconds)
     t0 = time.perf_counter()
     launches, rays = 0, []
-    while not distributed.agree(bool(stop)):
-        if launches >= total:
+    for first, split in launcher.steps(total):
+        if distributed.agree(bool(stop)):
             break
-        if distributed.agree(seconds is not None and launches > 0 and time.perf_counter() - t0 >= seconds):
+        if distributed.agree(seconds is not None and first > 0 and time.perf_counter() - t0 >= seconds):
             break
-        launched, launch_rays = launcher(film, launches, total, tiles)
+        launched, launch_rays = launcher(film, first, total, tiles, split)
         if not interrupt.wait(launched.samples, distributed.own_stop(stop)):
             break
         film = launched
         rays.append(launch_rays)
-        launches = min(launches + mesh_ops.size(mesh), total)
+        launches = min(first + (1 if split else mesh_ops.size(mesh)), total)
         bar.update(launches // tiles.count * m)
     if launches == 0:
         raise interrupt.NothingRendered(stop.reason)

@@ -74,8 +74,9 @@ class _State(NamedTuple):
     prev_delta: jnp.ndarray   # [N] bool: that direction came from a delta lobe (or the camera)
     tally: Tally
     records: Optional[records.VertexRecords]
-    index: Optional[jnp.ndarray] = None   # [N] uint32 path ids (RNG counter); None: 0..N-1
+    index: Optional[jnp.ndarray] = None   # [N] uint32 lane of each path in the batch; None: 0..N-1
     medium: Optional[jnp.ndarray] = None  # [N] int32 medium the path is in; None: no media
+    ids: Optional[jnp.ndarray] = None     # [lanes] uint32 path id (RNG stream) per lane; None: the lane
 
 
 def _uniforms(seed, depth, index, dims):
@@ -152,8 +153,9 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     n = state.alive.shape[0]
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
     path = index.astype(jnp.int32)
+    ids = index if state.ids is None else (state.ids if state.index is None else state.ids[path])
     u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
-                     state.depth, index)
+                     state.depth, ids)
     d = state.direction
     floor = offset_floor(scene.accel.scene_scale)
     # Dead lanes (the tail of a compacted batch) get tmax = 0: no traversal.
@@ -248,7 +250,7 @@ def _bounce(scene, settings: PathSettings, guide, key, state: _State):
     return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction, floor), direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
                   prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=state.records,
-                  index=state.index, medium=medium), bounce
+                  index=state.index, medium=medium, ids=state.ids), bounce
 
 
 def _keeps_records(settings: PathSettings, guide) -> bool:
@@ -340,14 +342,15 @@ def _past_emitters(scene, origin, direction):
     return carry[1]
 
 
-def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None):
+def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None, ids=None):
     """Radiance ``[3, N]`` arriving along the rays ``(origin, direction)``, the batch's
     `Tally`, and (with a guide and ``settings.record_vertices > 0``) the vertex records.
 
     For N > ``CHUNK`` the paths are compacted after every bounce and only the chunks holding
     live paths are traced (`_compacted_bounce`); the records then have one lane per padded
     lane, row i in the lane order of bounce i (see `jaxppg.guiding.records`). With ``live``
-    (may be traced) only the first ``live`` rays are traced; the others return 0.
+    (may be traced) only the first ``live`` rays are traced; the others return 0. ``ids [N]``
+    (uint32): each ray's path id, which names its random numbers (default: 0 … N − 1).
     """
     n = origin.shape[1]
     if settings.hide_emitters:
@@ -366,7 +369,8 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
                    records=records.empty(settings.record_vertices, lanes) if keep else None,
                    index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None,
                    medium=None if scene.media is None else media_ops.camera_media(scene.media,
-                                                                                  lanes))
+                                                                                  lanes),
+                   ids=None if ids is None else jnp.pad(ids, (0, pad)))
     if chunked:
         step = lambda st: _compacted_bounce(scene, settings, guide, key, st)
     else:
