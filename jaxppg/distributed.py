@@ -69,6 +69,12 @@ def own_stop(stop):
     return Stop()
 
 
+def stop_reason(stop) -> str:
+    """Why a render that every process agreed to stop stops: this process's ``stop``
+    reason, or that another process stopped."""
+    return stop.reason or "stopped in another process"
+
+
 def agree(flag: bool) -> bool:
     """``flag`` of every process, or-ed (a collective when there are several processes)."""
     if jax.process_count() == 1:

@@ -68,24 +68,28 @@ def run_forced(tmp_path, body, devices=4, timeout=600):
     return dict(np.load(out))
 
 
-def test_path_on_four_devices_traces_the_paths_of_one(tmp_path):
+@pytest.mark.slow
+@pytest.mark.parametrize("res, accel, method", [(16, "bvh", "brute"), (15, "bvh", "brute"),
+                                               (16, "embree", "embree")])
+def test_path_on_four_devices_traces_the_paths_of_one(tmp_path, res, accel, method):
     """The same launches, four at a time: every pixel gets the same samples, the same rays
-    are traced, and the image and its variance agree to float summation order."""
-    r = run_forced(tmp_path, """
-        # 2 spp per launch: the 12 spp are 6 launches, 2 steps on 4 devices (the second
-        # leaves 2 devices without a launch)
-        driver.MAX_PATHS_PER_LAUNCH = 16 * 16 * 2
-        scene = jaxppg.load_scene(SCENE)
+    are traced, and the image and its variance agree to float summation order. 2 spp per
+    launch: the 12 spp are 6 launches, one step of four and two launches cut into pieces
+    (at 15 × 15, whose 225 pixels 4 does not divide, a second step of whole launches that
+    leaves 2 devices idle); with Embree's host callbacks on every device too."""
+    r = run_forced(tmp_path, f"""
+        driver.MAX_PATHS_PER_LAUNCH = {res} * {res} * 2
+        scene = jaxppg.load_scene(SCENE, res="{res}", accel="{accel}")
         one, s1, f1 = driver.render_path(scene, spp=12, seed=7, devices=1)
         four, s4, f4 = driver.render_path(scene, spp=12, seed=7, devices=4)
         np.savez(OUT, one=one, four=four, m2_one=np.asarray(f1.m2), m2_four=np.asarray(f4.m2),
                  n_one=np.asarray(f1.samples), n_four=np.asarray(f4.samples),
                  rays=[s1["rays"], s4["rays"]], devices=[s1["devices"], s4["devices"]],
-                 paths=[s1["paths"], s4["paths"]])
+                 paths=[s1["paths"], s4["paths"]], accel=[s1["accel"], s4["accel"]])
     """)
-    assert list(r["devices"]) == [1, 4]
+    assert list(r["devices"]) == [1, 4] and list(r["accel"]) == [method] * 2
     assert (r["n_one"] == 12).all() and (r["n_four"] == 12).all()
-    assert r["paths"][0] == r["paths"][1] == 12 * 256
+    assert r["paths"][0] == r["paths"][1] == 12 * res * res
     assert r["rays"][0] == r["rays"][1]            # the very same paths
     scale = r["one"].max()
     assert scale > 0
@@ -122,32 +126,26 @@ def test_launch_steps_cut_only_the_launches_left_over():
 
 
 def test_a_single_launch_is_shared_by_the_devices(tmp_path):
-    """An image whose budget is one launch: on 4 devices each traces a quarter of its
-    pixels (16 × 16), and the image is the one-device image; a 15 × 15 image, whose 225
-    pixels 4 does not divide, is traced whole by one device, with the same result."""
+    """An image whose budget is one launch (16 × 16, 4 spp): on 4 devices each traces a
+    quarter of its pixels, and the image is the one-device image."""
     r = run_forced(tmp_path, """
         import jax
         from jaxppg.render import interrupt, tiles as tile_ops
-        out = {}
         scene = jaxppg.load_scene(SCENE)
         tiles = tile_ops.tiles_for(256, 4, driver.MAX_PATHS_PER_LAUNCH)
         launcher = driver._Launcher(scene, driver.path_settings(scene, "always"), 4, tiles,
                                     driver.mesh_ops.mesh(4), jax.random.key(5), 1)
         launcher.compile(interrupt.Stop())
         film, _ = launcher(launcher.film, 0, 1, tiles, True)
-        out["device_samples"] = np.asarray(film.samples)
-        for res in (16, 15):
-            scene = jaxppg.load_scene(SCENE, res=str(res))
-            one, s1, _ = driver.render_path(scene, spp=4, seed=5, devices=1)
-            four, s4, film = driver.render_path(scene, spp=4, seed=5, devices=4)
-            out.update({f"one{res}": one, f"four{res}": four, f"rays{res}": [s1["rays"], s4["rays"]]})
-        np.savez(OUT, **out)
+        one, s1, _ = driver.render_path(scene, spp=4, seed=5, devices=1)
+        four, s4, _ = driver.render_path(scene, spp=4, seed=5, devices=4)
+        np.savez(OUT, one=one, four=four, rays=[s1["rays"], s4["rays"]],
+                 device_samples=np.asarray(film.samples))
     """)
     quarters = np.repeat(np.eye(4, dtype=int), 64, axis=1) * 4      # device d: pixels 64d … 64d + 63
     np.testing.assert_array_equal(r["device_samples"], quarters)
-    for res in (16, 15):
-        assert r[f"rays{res}"][0] == r[f"rays{res}"][1]
-        np.testing.assert_allclose(r[f"four{res}"], r[f"one{res}"], rtol=1e-5, atol=1e-6 * r[f"one{res}"].max())
+    assert r["rays"][0] == r["rays"][1]
+    np.testing.assert_allclose(r["four"], r["one"], rtol=1e-5, atol=1e-6 * r["one"].max())
 
 
 def test_devices_reach_the_renderer_and_bad_counts_are_refused(monkeypatch):
@@ -319,6 +317,42 @@ def test_two_processes_render_the_image_of_one(tmp_path):
     """, devices=1)
     assert many["devices"] == 4 and many["processes"] == 2 and many["rays"] == one["rays"]
     np.testing.assert_allclose(many["image"], one["image"], rtol=1e-5, atol=1e-6 * one["image"].max())
+
+
+@pytest.mark.slow
+def test_processes_stop_together(tmp_path):
+    """A stop requested in process 1 after its first launch ends both processes after the
+    same launches, and process 0's stats say why; a time budget ends both after the same
+    launches too, as a complete render."""
+    procs = _start_processes(tmp_path, """
+        from jaxppg.render import interrupt
+
+        class StopInProcessOne:
+            def __init__(self, stop):
+                self.stop = stop
+
+            def update(self, done_spp):
+                if PROCESS == 1:
+                    self.stop.request("test stop")
+
+            def close(self):
+                pass
+
+        driver.MAX_PATHS_PER_LAUNCH = 16 * 16 * 2
+        scene = jaxppg.load_scene(SCENE)
+        stop = interrupt.Stop()
+        _, stopped, _ = driver.render_path(scene, spp=64, seed=1, stop=stop, progress=StopInProcessOne(stop))
+        _, budget, _ = driver.render_path(scene, seconds=3.0, seed=1)
+        np.savez(OUT, reason=str(stopped["partial_reason"]), spp=stopped["spp"], budget_spp=budget["spp"],
+                 budget_partial=budget["partial"])
+    """, devices=1)
+    for code, err in _finish(procs, 600):
+        assert code == 0, err[-4000:]
+    zero, one = (dict(np.load(tmp_path / f"out{i}.npz")) for i in (0, 1))
+    assert str(zero["reason"]) == "stopped in another process" and str(one["reason"]) == "test stop"
+    assert 2 <= zero["spp"] == one["spp"] < 64
+    assert zero["budget_spp"] == one["budget_spp"] > 0
+    assert not zero["budget_partial"] and not one["budget_partial"]
 
 
 @pytest.mark.slow

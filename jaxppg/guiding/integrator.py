@@ -488,7 +488,7 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
             record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
             for tile in range(batch_tiles.count):
                 if distributed.agree(bool(stop)):
-                    cut = stop.reason or "stopped in another process"
+                    cut = distributed.stop_reason(stop)
                 elif time_spent() and not final and done_passes > 0:
                     cut = "time budget"     # a learning iteration ran past the budget
                 if cut is not None or (final and p > 0 and time_spent()):

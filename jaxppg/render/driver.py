@@ -29,6 +29,7 @@ from .progress import Progress
 
 MAX_PATHS_PER_LAUNCH = 1 << 18
 NEE_MODES = ("never", "always", "kickstart")
+UNBOUNDED_LAUNCHES = 2 ** 31 - 1   # the launch count of a time budget
 
 
 def samples_per_launch(num_pixels: int, spp: int | None) -> int:
@@ -128,9 +129,12 @@ class _Launcher:
                            donate_argnums=(1,))
 
         arguments = (self.arrays, self.film, self.root, np.int32(0), np.int32(0))
-        self.lowered = {False: lambda: step(1).lower(*arguments)}
-        if self.pieces > 1 and total % mesh.size:
-            self.lowered[True] = lambda: step(self.pieces).lower(*arguments)
+        # the programs the steps use: whole steps while N launches are left, pieces after
+        n, cut = mesh.size, self.pieces > 1
+        splits = {split for split, used in ((False, total >= n or not cut), (True, cut and total % n > 0))
+                  if used}
+        self.lowered = {split: partial(lambda pieces: step(pieces).lower(*arguments),
+                                       self.pieces if split else 1) for split in splits}
         self.merge = jax.jit(mesh_ops.on_mesh(mesh, lambda f: mesh_ops.merge_films(mesh_ops.local(f)),
                                              (mesh_ops.SPLIT,), mesh_ops.SHARED))
 
@@ -211,7 +215,7 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     memory.check_fits(scene, memory.path_bytes(width * height, m * tiles.size))
     mesh = mesh_ops.mesh(devices)
     # the launches of an spp budget (m divides it); a time budget launches until it is spent
-    total = 2 ** 31 - 1 if seconds is not None else spp // m * tiles.count
+    total = UNBOUNDED_LAUNCHES if seconds is not None else spp // m * tiles.count
     launcher = _Launcher(scene, settings, m, tiles, mesh, jax.random.key(seed), total)
     film = launcher.film
 
@@ -221,27 +225,29 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
 
     bar = progress if progress is not None else Progress(spp, seconds)
     t0 = time.perf_counter()
-    launches, rays = 0, []
+    launches, rays, cut = 0, [], None
     for first, split in launcher.steps(total):
         if distributed.agree(bool(stop)):
+            cut = distributed.stop_reason(stop)
             break
         if distributed.agree(seconds is not None and first > 0 and time.perf_counter() - t0 >= seconds):
             break
         launched, launch_rays = launcher(film, first, total, tiles, split)
         if not interrupt.wait(launched.samples, distributed.own_stop(stop)):
+            cut = stop.reason
             break
         film = launched
         rays.append(launch_rays)
         launches = min(first + (1 if split else mesh_ops.size(mesh)), total)
         bar.update(launches // tiles.count * m)
     if launches == 0:
-        raise interrupt.NothingRendered(stop.reason)
+        raise interrupt.NothingRendered(cut)
     film = launcher.result(film)
     jax.block_until_ready(film)
     render_seconds = time.perf_counter() - t0
     bar.close()
     samples = mesh_ops.fetch(film.samples)
-    stats = run_stats(scene, "path", settings, samples, spp, stop.reason, compile_seconds,
+    stats = run_stats(scene, "path", settings, samples, spp, cut, compile_seconds,
                       render_seconds, nee, seed, int(sum(int(mesh_ops.fetch(r)) for r in rays)), mesh)
     image = film_ops.to_image(mesh_ops.fetch(film.mean), width, height)
     stats["rejected_samples"] = int(mesh_ops.fetch(film.rejected))
