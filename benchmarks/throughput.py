@@ -2,7 +2,7 @@
 
     python benchmarks/throughput.py [--scene scenes/cornell-box.xml | --scene large]
                                     [--res 256] [--spp 64] [--repeats 3] [--nee always]
-                                    [--accel embree,bvh]
+                                    [--accel embree,bvh] [--integrators path,ppg]
 
 Both render the same XML at the same resolution and spp; the time is until the pixels are
 in a numpy array. jaxppg runs once per accelerator of ``--accel``; scene loading (parsing
@@ -62,16 +62,23 @@ def time_mitsuba(scene_path, res, spp, repeats):
     return variant, load, times
 
 
-def time_jaxppg(scene_path, res, spp, repeats, nee, accel):
-    """``(load seconds, first run's stats, the timed runs' stats)``."""
+def time_jaxppg(scene_path, res, spp, repeats, nee, accel, integrator):
+    """``(load seconds, first run's stats, the timed runs' stats)`` of ``integrator``
+    (``path``, or ``ppg`` with the `improved` parameters)."""
     import jaxppg
+    from jaxppg.guiding import parameters
+    from jaxppg.guiding.integrator import render_ppg
     from jaxppg.render.driver import render_path
     t0 = time.perf_counter()
     scene = jaxppg.load_scene(scene_path, accel=accel, res=str(res))
     load = time.perf_counter() - t0
-    _, first, _ = render_path(scene, spp=spp, nee=nee, seed=999)
-    runs = [render_path(scene, spp=spp, nee=nee, seed=s)[1] for s in range(repeats)]
-    return load, first, runs
+    if integrator == "path":
+        render = lambda seed: render_path(scene, spp=spp, nee=nee, seed=seed)[1]
+    else:
+        params = parameters.resolve("improved")
+        render = lambda seed: render_ppg(scene, params, spp=spp, nee=nee, seed=seed).stats
+    first = render(999)
+    return load, first, [render(s) for s in range(repeats)]
 
 
 def main():
@@ -83,7 +90,10 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--nee", default="always", choices=("always", "never"))
     ap.add_argument("--accel", default="embree,bvh", help="jaxppg accelerators, comma-separated")
+    ap.add_argument("--integrators", default="path", help="jaxppg integrators, comma-separated: path, ppg")
     args = ap.parse_args()
+    if "path" not in args.integrators.split(","):
+        ap.error("--integrators: path is needed (the rays per path and the guided cost come from it)")
     with tempfile.TemporaryDirectory() as folder:
         scene = args.scene
         if scene == "large":
@@ -95,12 +105,16 @@ def main():
 def report(scene, args):
     import jax
     paths = args.res * args.res * args.spp
-    rows = []
+    rows, seconds_of = [], {}
     for accel in args.accel.split(","):
-        load, first, runs = time_jaxppg(scene, args.res, args.spp, args.repeats, args.nee, accel)
-        rows.append((f"jaxppg {first['accel']}", load, statistics.median(r["render_seconds"] for r in runs),
-                     first))
-    rays_per_path = statistics.median(r["rays"] for r in runs) / paths
+        for integrator in args.integrators.split(","):
+            load, first, runs = time_jaxppg(scene, args.res, args.spp, args.repeats, args.nee, accel, integrator)
+            seconds = statistics.median(r["render_seconds"] for r in runs)
+            seconds_of[first["accel"], integrator] = seconds
+            name = f"jaxppg {first['accel']}" + ("" if integrator == "path" else f" {integrator}")
+            rows.append((name, load, seconds, first))
+            if integrator == "path":
+                rays_per_path = statistics.median(r["rays"] for r in runs) / paths
     variant, load, mt = time_mitsuba(scene, args.res, args.spp, args.repeats)
     mt = statistics.median(mt)
     print(f"scene {Path(scene).name}, {args.res}x{args.res}, {args.spp} spp, nee {args.nee}, "
@@ -111,7 +125,11 @@ def report(scene, args):
         compile_s = f"{stats['compile_seconds']:>11.2f}" if stats else ""
         print(f"{name:<24}{load_s:>8.2f}{seconds:>10.3f}{paths / seconds / 1e6:>10.3f}"
               f"{paths * rays_per_path / seconds / 1e6:>10.3f}{mt / seconds:>12.3f}{compile_s}")
-    print(f"rays per path {rays_per_path:.2f} (jaxppg's count, used for Mitsuba's rays/s too)")
+    print(f"rays per path {rays_per_path:.2f} (jaxppg's count of path, used for Mitsuba's rays/s too)")
+    for (accel, integrator), seconds in seconds_of.items():
+        if integrator != "path" and (accel, "path") in seconds_of:
+            print(f"{integrator} cost per sample relative to path with {accel}: "
+                  f"{seconds / seconds_of[accel, 'path']:.2f}")
 
 
 if __name__ == "__main__":
