@@ -13,11 +13,15 @@ Every process must take the same decisions (when to stop, how many launches): `a
 each one a collective, true when it is true in any process (so an interrupt of one process
 stops them all at the same launch).
 
-Failure: a process that cannot reach the coordinator within ``timeout`` seconds, or whose
-peer dies, gets an error from JAX's coordination service (missed heartbeats: within
+Failure: a process other than 0 first waits up to ``timeout`` seconds for the coordinator's
+port to accept a connection (`_reach`), and ends with one line naming the address when it
+does not (JAX's own client would abort the process with a stack trace); a process whose
+peer dies gets an error from JAX's coordination service (missed heartbeats: within
 ``timeout`` seconds) rather than waiting for ever.
 """
 import os
+import socket
+import time
 
 import jax
 import numpy as np
@@ -45,6 +49,10 @@ def initialize(coordinator=None, num_processes=None, process_id=None, timeout=DE
         raise JaxppgError(f"num_processes={num_processes!r}: expected at least 1")
     if process_id is not None and num_processes is not None and not 0 <= process_id < num_processes:
         raise JaxppgError(f"process_id={process_id!r}: expected 0 … {num_processes - 1}")
+    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    process_id = process_id if process_id is not None else os.environ.get("JAX_PROCESS_ID")
+    if coordinator is not None and process_id is not None and int(process_id) != 0:
+        _reach(coordinator, timeout)
     # CPU devices of different processes talk through gloo (unused on GPUs)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     try:
@@ -53,6 +61,23 @@ def initialize(coordinator=None, num_processes=None, process_id=None, timeout=DE
                                    heartbeat_timeout_seconds=timeout)
     except (RuntimeError, ValueError) as e:
         raise JaxppgError(f"coordinator {coordinator or 'from the environment'}: {e}") from None
+
+
+def _reach(coordinator: str, timeout: float):
+    """Wait until ``host:port`` accepts a TCP connection; `JaxppgError` after ``timeout`` s."""
+    host, _, port = coordinator.rpartition(":")
+    if not host or not port.isdigit():
+        raise JaxppgError(f"coordinator {coordinator!r}: expected host:port")
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+                return
+        except OSError as e:
+            if time.monotonic() >= deadline:
+                raise JaxppgError(f"coordinator {coordinator}: not reachable within {timeout:g} s "
+                                  f"({e.strerror or e}); is process 0 running?") from None
+            time.sleep(0.2)
 
 
 def is_writer() -> bool:

@@ -355,6 +355,26 @@ def test_processes_stop_together(tmp_path):
     assert not zero["budget_partial"] and not one["budget_partial"]
 
 
+def test_an_unreachable_coordinator_is_one_clear_error(tmp_path):
+    """Process 1 of 2, its coordinator's port closed: one line naming the address, within
+    the timeout (JAX's client alone would abort the process with a stack trace)."""
+    script = _script(tmp_path, f"""
+        from jaxppg import distributed
+        from jaxppg.errors import JaxppgError
+        try:
+            distributed.initialize("127.0.0.1:{_free_port()}", 2, 1, timeout=3)
+        except JaxppgError as e:
+            print(e)
+            sys.exit(2)
+    """)
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, str(script)], env=_environment(1), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr[-3000:]
+    assert "not reachable within 3 s" in done.stdout and "127.0.0.1:" in done.stdout
+    assert time.monotonic() - t0 < 60
+
+
 @pytest.mark.slow
 def test_a_process_that_dies_ends_the_others(tmp_path):
     """Process 1 dies before rendering: process 0 ends with JAX's error naming the task that
