@@ -11,6 +11,7 @@ import pytest
 
 from estimates import load
 from jaxppg.guiding import records, sdtree
+from jaxppg.render import vertices
 from jaxppg.guiding.mixture import make_guide
 from jaxppg.render.camera import generate_rays
 from jaxppg.render.driver import path_settings
@@ -21,17 +22,17 @@ MAX_DEPTH = 5
 
 
 def test_credit_goes_to_each_paths_own_slot():
-    rec = records.empty(3, 5)
+    rec = vertices.empty(3, 5)
     contribution = jnp.arange(15, dtype=jnp.float32).reshape(3, 5) + 1.0
     before = jnp.asarray([0, 3, 1, 1, 2], jnp.int32)
     path = jnp.asarray([3, 0, 4, 1, 2], jnp.int32)           # lane l holds path path[l]
-    credit = np.asarray(records.credit(rec, before, contribution, path).credit)
+    credit = np.asarray(vertices.credit(rec, before, contribution, path).credit)
     expected = np.zeros((4, 3, 5), np.float32)
     expected[np.asarray(before), :, np.asarray(path)] = np.asarray(contribution).T
     np.testing.assert_array_equal(credit, expected)
     # a scalar index credits every path at that slot
     np.testing.assert_array_equal(
-        np.asarray(records.credit(rec, jnp.int32(2), contribution, jnp.arange(5)).credit)[2],
+        np.asarray(vertices.credit(rec, jnp.int32(2), contribution, jnp.arange(5)).credit)[2],
         np.asarray(contribution))
 
 

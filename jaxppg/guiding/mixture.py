@@ -18,17 +18,39 @@ import jax.numpy as jnp
 
 from .. import vecmath
 from ..render import bsdf
+from ..render.sampler import VertexSample
 from . import sdtree
 
 
 class Guide(NamedTuple):
-    """What the path tracer needs of the guiding state during one pass (a pytree)."""
+    """What the path tracer needs of the guiding state during one pass (a pytree): the
+    `jaxppg.render.sampler.DirectionSampler` of the BSDF/SD-tree mixture."""
     tree: sdtree.SDTree
     leaf_grid: jnp.ndarray  # int32 [4096] `sdtree.leaf_grid` of the tree: where leaf lookups start
     tables: sdtree.SamplingTables  # `sdtree.sampling_tables` of the tree: where its queries start
     alpha: jnp.ndarray     # [S] BSDF selection probability per spatial node
     built: jnp.ndarray     # [] bool: the sampling trees hold a learned distribution
     nee_on: jnp.ndarray    # [] bool: next-event estimation in this pass (kickstart switches it)
+
+    def locate(self, p):
+        """The spatial leaf of each vertex ``p [3, N]``."""
+        return sdtree.leaf_index(self.tree, p, self.leaf_grid)[0]
+
+    def sample(self, g, leaf, frame, wi, u) -> VertexSample:
+        """`sample` with ``u`` rows (lobe, direction ×2, selection, guide ×2)."""
+        return sample(self, g, leaf, frame, wi, u[3], u[0], u[1:3], u[4:6])
+
+    def pdf(self, g, leaf, frame, p_bsdf, wo):
+        return mis_pdf(self, g, leaf, p_bsdf, wo)
+
+    def survival(self, throughput):
+        """The PPG reference's Russian roulette: clamp(max β, 0.1, 0.99) before the tree is
+        built, 0.99 after."""
+        return jnp.where(self.built, 0.99, jnp.clip(vecmath.max3(throughput), 0.1, 0.99))
+
+    def selection(self, leaf):
+        """α at the vertices (1 while the tree is not built: the BSDF alone)."""
+        return jnp.where(self.built, self.alpha[leaf], 1.0)
 
 
 def make_guide(tree, alpha, built, nee_on, tables=None) -> Guide:
@@ -37,17 +59,6 @@ def make_guide(tree, alpha, built, nee_on, tables=None) -> Guide:
     tables = sdtree.sampling_tables(tree) if tables is None else tables
     return Guide(tree=tree, leaf_grid=sdtree.leaf_grid(tree), tables=tables,
                  alpha=alpha, built=built, nee_on=nee_on)
-
-
-class VertexSample(NamedTuple):
-    direction: jnp.ndarray  # [3, N] world
-    weight: jnp.ndarray     # [3, N] f·cos / p_final (delta: the lobe's weight, / α if guided)
-    pdf: jnp.ndarray        # [N] p_final (delta: the lobe probability, × α if guided)
-    delta: jnp.ndarray      # [N] bool
-    f_cos: jnp.ndarray      # [3, N] f·cos (delta: weight · lobe probability)
-    p_bsdf: jnp.ndarray     # [N]
-    p_guide: jnp.ndarray    # [N]
-    leaf: jnp.ndarray       # [N] spatial leaf of the vertex
 
 
 def guided_here(guide: Guide, g):

@@ -17,11 +17,11 @@ directly visible emitters, 2 adds direct illumination, -1 is unbounded. ``hide_e
 hides what camera rays see directly, also as in Mitsuba 3: the environment is black to them,
 and area lights are transparent to them (they go on to what lies behind).
 
-With a ``guide`` (`jaxppg.guiding.mixture.Guide`) the continuation direction comes from the
-BSDF/SD-tree mixture, NEE is weighted against p_final, Russian roulette follows the PPG
-reference (survival clamp(max β, 0.1, 0.99) before the tree is built, 0.99 after), and the
-first ``record_vertices`` vertices of every path are kept for training
-(`jaxppg.guiding.records`).
+The continuation direction comes from a direction sampler (`jaxppg.render.sampler`): the
+BSDF's own by default, or a guide (the guided integrator's BSDF/SD-tree mixture,
+`jaxppg.guiding.mixture.Guide`), against whose density NEE is weighted and whose rule
+Russian roulette follows; with ``record_vertices`` > 0 the first vertices of every path are
+kept (`jaxppg.render.vertices`) for a guide to learn from.
 """
 from functools import partial
 from typing import NamedTuple, Optional
@@ -30,8 +30,9 @@ import jax
 import jax.numpy as jnp
 
 from .. import vecmath
-from ..guiding import mixture, records
 from . import bsdf, lights, media as media_ops, texture
+from . import vertices as records
+from .sampler import BsdfSampler
 from .geometry import closest_hit, occluded, offset_floor, shadow_ray, spawn, surface
 
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
@@ -130,137 +131,149 @@ def _local_frame(tris, s, d):
     return frame, vecmath.to_local(-d, *frame), tris.material[s.prim]
 
 
-def _bsdf_sample(g, frame, wi, u):
-    bs = bsdf.sample_at(g, wi, u[0], u[1:3])
-    return mixture.VertexSample(direction=vecmath.to_world(bs.wo, *frame), weight=bs.weight,
-                                pdf=bs.pdf, delta=bs.delta, f_cos=bs.weight * bs.pdf,
-                                p_bsdf=bs.pdf, p_guide=jnp.zeros_like(bs.pdf),
-                                leaf=jnp.zeros(bs.pdf.shape, jnp.int32))
+class _Vertex(NamedTuple):
+    """Where a bounce's rays landed, and what its parts read there."""
+    hit: object               # `geometry.closest_hit`'s hits
+    s: object                 # `geometry.surface` at them
+    beta: jnp.ndarray         # [3, N] throughput at the hit: the segment's transmittance included
+    active: jnp.ndarray       # [N] bool: the path goes on from this surface (if it survives)
+    frame: tuple              # shading frame (s, t, n)
+    wi: jnp.ndarray           # [3, N] local incident direction
+    g: object                 # the vertices' `bsdf.gather`-ed (and textured) materials
+    leaf: object              # the sampler's region (`sampler.DirectionSampler.locate`)
 
 
-def _survival(settings, guide, throughput):
-    """Russian-roulette survival probability: Mitsuba's min(max β, 0.95), or the PPG rule."""
-    peak = vecmath.max3(throughput)
-    if guide is None:
-        return jnp.minimum(peak, 0.95)
-    return jnp.where(guide.built, 0.99, jnp.clip(peak, 0.1, 0.99))
+def _arrive(scene, settings: PathSettings, sampler, state: _State):
+    """The bounce's rays traced to their hits (dead lanes, the tail of a compacted batch, get
+    tmax = 0: no traversal), with the shading there: ``(vertex, rays traced so far)``."""
+    d = state.direction
+    hit = closest_hit(scene, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
+    rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
+    s = vecmath.once(surface, scene, hit, state.origin, d)
+    beta = state.throughput
+    if scene.media is not None:
+        beta = beta * vecmath.once(media_ops.transmittance, scene.media, state.medium, hit.t)
+    depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
+    active = state.alive & s.valid & depth_ok
+    frame, wi, mid = vecmath.once(_local_frame, scene.tris, s, d)
+    g = bsdf.gather(scene.materials, mid)
+    if scene.textures is not None:
+        uv = texture.uv_at(scene.tris.uv, s.prim, hit.b1, hit.b2)
+        g = texture.apply(scene.textures, g, uv, bsdf.textured_tint)
+    return _Vertex(hit, s, beta, active, frame, wi, g, sampler.locate(s.p)), rays
 
 
-def _bounce(scene, settings: PathSettings, guide, key, state: _State):
-    """One bounce of the lanes of ``state``: the new state (its records untouched) and, when
-    vertex records are kept, the bounce's `records.BounceRecord` (else None)."""
-    tris, mats, lt = scene.tris, scene.materials, scene.lights
+def _emission_found(scene, settings: PathSettings, state: _State, v: _Vertex, nee_on, shared):
+    """What the sampled direction found, β · w_MIS · L_e (a hit area light, or the
+    environment on a miss), and where it was MIS-weighted against NEE."""
+    n = state.alive.shape[0]
+    d = state.direction
+    show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
+    emitted = vecmath.once(_emission, scene.lights, scene.tris, v.s, d)
+    mis_weighted = jnp.zeros((n,), bool)
+    w_emit = 1.0
+    if settings.nee:
+        light_pdf = jnp.where(v.s.valid, lights.hit_emitter_pdf(scene.lights, v.s, d, v.hit.t, scene.analytic),
+                              lights.env_emitter_pdf(scene.lights, d))
+        mis_weighted = ~state.prev_delta & nee_on
+        # the per-lane weights in kernels of their own (vecmath.once): fused into the
+        # colour sums below, XLA would compute them once per channel
+        w_emit = vecmath.once(_emission_weight, mis_weighted, state.prev_pdf, light_pdf)
+    return shared(_found, state.alive & show, v.beta, w_emit, emitted), mis_weighted
+
+
+def _next_event(scene, sampler, state: _State, v: _Vertex, nee_on, u, shared):
+    """One light sample's contribution (its MIS weight against the sampler's density, its
+    shadow ray) and the shadow rays traced, for uniforms ``u [3, N]``."""
+    s, floor = v.s, offset_floor(scene.accel.scene_scale)
+    em = vecmath.once(lights.sample_emitter, scene.lights, scene.tris, s.p, u[0], u[1:3], scene.analytic)
+    wo = vecmath.once(vecmath.to_local, em.direction, *v.frame)
+    f, p_dir = bsdf.eval_pdf_at(v.g, v.wi, wo)
+    p_dir = sampler.pdf(v.g, v.leaf, v.frame, p_dir, em.direction)
+    usable = v.active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
+    shadow_origin, shadow_direction, tmax = shadow_ray(s.p, s.ng, em.direction, em.point, em.distance, floor)
+    visible = usable & ~occluded(scene, shadow_origin, shadow_direction, jnp.where(usable, tmax, 0.0))
+    rays = jnp.sum(usable, dtype=jnp.int32)
+    beta_light = v.beta
+    if scene.media is not None:    # the shadow segment runs in the medium on the light's side
+        towards = media_ops.after_surface(scene.media, s.prim, s.ng, em.direction, state.medium)
+        beta_light = v.beta * vecmath.once(media_ops.transmittance, scene.media, towards, em.distance)
+    direct = shared(_direct, visible, beta_light, f, em.radiance,
+                    vecmath.once(_light_weight, em.pdf, p_dir, em.delta))
+    return direct, rays
+
+
+def _count_selection(tally: Tally, sampler, v: _Vertex, vs):
+    """The tally with the sampler's BSDF-selection probability at the vertices that drew a
+    non-delta direction (nothing for a sampler that is not a mixture)."""
+    selected = sampler.selection(v.leaf)
+    if selected is None:
+        return tally
+    counted = v.active & (vs.pdf > 0) & ~vs.delta
+    return tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
+                          alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, selected, 0.0)))
+
+
+def _roulette(settings: PathSettings, sampler, depth, throughput, u):
+    """Russian roulette from ``rr_depth`` on, with the sampler's survival probability:
+    ``(survives [N], throughput / survival)``."""
+    survival = sampler.survival(throughput)
+    roulette = depth >= settings.rr_depth
+    survives = jnp.where(roulette, u < survival, True)
+    return survives, jnp.where(roulette, throughput / jnp.where(survival > 0, survival, 1.0), throughput)
+
+
+def _bounce(scene, settings: PathSettings, sampler, key, state: _State):
+    """One bounce of the lanes of ``state``: emission found, next-event estimation, the
+    continuation direction and Russian roulette. Returns the new state (its records
+    untouched) and, when vertex records are kept, the bounce's `records.BounceRecord`."""
     n = state.alive.shape[0]
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
     path = index.astype(jnp.int32)
     ids = index if state.ids is None else (state.ids if state.index is None else state.ids[path])
     u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
                      state.depth, ids)
-    d = state.direction
-    floor = offset_floor(scene.accel.scene_scale)
-    # Dead lanes (the tail of a compacted batch) get tmax = 0: no traversal.
-    hit = closest_hit(scene, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
-    rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
-    s = vecmath.once(surface, scene, hit, state.origin, d)
-    keep = _keeps_records(settings, guide)
-    nee_on = settings.nee if guide is None else (settings.nee & guide.nee_on)
-    media = scene.media
-    beta = state.throughput     # β at the hit: the segment's transmittance included
-    if media is not None:
-        beta = beta * vecmath.once(media_ops.transmittance, media, state.medium, hit.t)
-
-    # Emission found by the sampled direction: a hit area light, or the environment on a miss.
-    show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
-    emitted = vecmath.once(_emission, lt, tris, s, d)
-    mis_weighted = jnp.zeros((n,), bool)
-    w_emit = 1.0
-    if settings.nee:
-        light_pdf = jnp.where(s.valid, lights.hit_emitter_pdf(lt, s, d, hit.t, scene.analytic),
-                              lights.env_emitter_pdf(lt, d))
-        mis_weighted = ~state.prev_delta & nee_on
-        # the per-lane weights in kernels of their own (vecmath.once): fused into the
-        # colour sums below, XLA would compute them once per channel
-        w_emit = vecmath.once(_emission_weight, mis_weighted, state.prev_pdf, light_pdf)
+    keep = settings.record_vertices > 0
+    nee_on = settings.nee & sampler.nee_on
+    v, rays = _arrive(scene, settings, sampler, state)
     # with vertex records, what a bounce finds feeds both the radiance and the records'
     # credit: computed once (else XLA recomputes it inside the credit's scatter operand)
     shared = vecmath.once if keep else (lambda fn, *a: fn(*a))
-    found = shared(_found, state.alive & show, beta, w_emit, emitted)
+    found, mis_weighted = _emission_found(scene, settings, state, v, nee_on, shared)
     radiance = state.radiance + found
-
-    depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
-    active = state.alive & s.valid & depth_ok
-    frame, wi, mid = vecmath.once(_local_frame, tris, s, d)
-    g = bsdf.gather(mats, mid)
-    if scene.textures is not None:
-        uv = texture.uv_at(tris.uv, s.prim, hit.b1, hit.b2)
-        g = texture.apply(scene.textures, g, uv, bsdf.textured_tint)
-    leaf = None if guide is None else mixture.sdtree.leaf_index(guide.tree, s.p, guide.leaf_grid)[0]
-
+    direct = jnp.zeros_like(found)
     if settings.nee:
-        em = vecmath.once(lights.sample_emitter, lt, tris, s.p, u[0], u[1:3], scene.analytic)
-        wo = vecmath.once(vecmath.to_local, em.direction, *frame)
-        f, p_dir = bsdf.eval_pdf_at(g, wi, wo)
-        if guide is not None:
-            p_dir = mixture.mis_pdf(guide, g, leaf, p_dir, em.direction)
-        usable = active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
-        shadow_origin, shadow_direction, tmax = shadow_ray(s.p, s.ng, em.direction, em.point,
-                                                           em.distance, floor)
-        visible = usable & ~occluded(scene, shadow_origin, shadow_direction,
-                                     jnp.where(usable, tmax, 0.0))
-        rays = rays + jnp.sum(usable, dtype=jnp.int32)
-        beta_light = beta
-        if media is not None:    # the shadow segment runs in the medium on the light's side
-            towards = media_ops.after_surface(media, s.prim, s.ng, em.direction, state.medium)
-            beta_light = beta * vecmath.once(media_ops.transmittance, media, towards, em.distance)
-        direct = shared(_direct, visible, beta_light, f, em.radiance,
-                        vecmath.once(_light_weight, em.pdf, p_dir, em.delta))
-        radiance = radiance + direct
-    else:
-        direct = jnp.zeros_like(found)
+        direct, shadow_rays = _next_event(scene, sampler, state, v, nee_on, u[0:3], shared)
+        radiance, rays = radiance + direct, rays + shadow_rays
 
-    if guide is None:
-        vs = vecmath.once(_bsdf_sample, g, frame, wi, u[3:6])
-    else:
-        vs = vecmath.once(lambda *a: mixture.sample(guide, *a), g, leaf, frame, wi,
-                          u[6], u[3], u[4:6], u[7:9])
-    throughput = beta * vs.weight
-    tally = state.tally._replace(rays=rays)
-    if guide is not None:
-        counted = active & (vs.pdf > 0) & ~vs.delta
-        alpha_here = jnp.where(guide.built, guide.alpha[leaf], 1.0)    # BSDF alone until built
-        tally = tally._replace(vertices=tally.vertices + jnp.sum(counted, dtype=jnp.int32),
-                               alpha_sum=tally.alpha_sum + jnp.sum(jnp.where(counted, alpha_here, 0.0)))
+    vs = vecmath.once(sampler.sample, v.g, v.leaf, v.frame, v.wi, u[3:9])
+    throughput = v.beta * vs.weight
+    tally = _count_selection(state.tally._replace(rays=rays), sampler, v, vs)
     bounce = None
     if keep:
         bounce = records.BounceRecord(
-            index=state.depth, keep=active & (vs.pdf > 0), path=path, position=s.p,
+            index=state.depth, keep=v.active & (vs.pdf > 0), path=path, position=v.s.p,
             direction=vs.direction, throughput=throughput, f_cos=vs.f_cos, pdf=vs.pdf,
             p_bsdf=vs.p_bsdf, p_guide=vs.p_guide, leaf=vs.leaf, delta=vs.delta,
             before=jnp.stack([state.depth - mis_weighted.astype(jnp.int32),
                               jnp.broadcast_to(state.depth, (n,))]),
             contribution=jnp.stack([found, direct]))
     depth = state.depth + 1
-    survival = _survival(settings, guide, throughput)
-    roulette = depth >= settings.rr_depth
-    survives = jnp.where(roulette, u[9] < survival, True)
-    throughput = jnp.where(roulette, throughput / jnp.where(survival > 0, survival, 1.0), throughput)
-    alive = active & survives & (vecmath.max3(throughput) > 0)
-    medium = None if media is None else media_ops.after_surface(media, s.prim, s.ng, vs.direction,
-                                                                 state.medium)
-    return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction, floor), direction=vs.direction,
+    survives, throughput = _roulette(settings, sampler, depth, throughput, u[9])
+    alive = v.active & survives & (vecmath.max3(throughput) > 0)
+    s = v.s
+    medium = None if scene.media is None else media_ops.after_surface(scene.media, s.prim, s.ng, vs.direction,
+                                                                       state.medium)
+    return _State(depth=depth, origin=spawn(s.p, s.ng, vs.direction, offset_floor(scene.accel.scene_scale)),
+                  direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
                   prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=state.records,
                   index=state.index, medium=medium, ids=state.ids), bounce
 
 
-def _keeps_records(settings: PathSettings, guide) -> bool:
-    """Whether a trace keeps vertex records (guided, ``record_vertices > 0``)."""
-    return guide is not None and settings.record_vertices > 0
-
-
-def _plain_bounce(scene, settings, guide, key, state: _State) -> _State:
+def _plain_bounce(scene, settings, sampler, key, state: _State) -> _State:
     """One bounce of the whole batch (lanes never move), its vertex records written."""
-    state, bounce = _bounce(scene, settings, guide, key, state)
+    state, bounce = _bounce(scene, settings, sampler, key, state)
     if bounce is None:
         return state
     return state._replace(records=records.add_bounce(state.records, bounce, 0))
@@ -281,7 +294,7 @@ def _lane_fields(state: _State):
     return tuple(f for f in _LANE_FIELDS if getattr(state, f) is not None)
 
 
-def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
+def _compacted_bounce(scene, settings, sampler, key, state: _State) -> _State:
     """One bounce of the live paths only: they are packed first, so it runs on the
     ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail.
 
@@ -303,7 +316,7 @@ def _compacted_bounce(scene, settings, guide, key, state: _State) -> _State:
         sub = state._replace(tally=tally, records=None, **lanes)
 
         def traced(sub, rec):
-            out, bounce = _bounce(scene, settings, guide, key, sub)
+            out, bounce = _bounce(scene, settings, sampler, key, sub)
             if bounce is not None:
                 rec = records.add_bounce(rec, bounce, c * CHUNK)
             return out.tally, rec, {f: getattr(out, f) for f in fields}
@@ -344,11 +357,12 @@ def _past_emitters(scene, origin, direction):
 
 def trace(scene, settings: PathSettings, key, origin, direction, guide=None, live=None, ids=None):
     """Radiance ``[3, N]`` arriving along the rays ``(origin, direction)``, the batch's
-    `Tally`, and (with a guide and ``settings.record_vertices > 0``) the vertex records.
+    `Tally`, and (with ``settings.record_vertices > 0``) the vertex records. ``guide``: the
+    direction sampler (`jaxppg.render.sampler`; default: the BSDF's).
 
     For N > ``CHUNK`` the paths are compacted after every bounce and only the chunks holding
     live paths are traced (`_compacted_bounce`); the records then have one lane per padded
-    lane, row i in the lane order of bounce i (see `jaxppg.guiding.records`). With ``live``
+    lane, row i in the lane order of bounce i (see `jaxppg.render.vertices`). With ``live``
     (may be traced) only the first ``live`` rays are traced; the others return 0. ``ids [N]``
     (uint32): each ray's path id, which names its random numbers (default: 0 … N − 1).
     """
@@ -356,7 +370,8 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     if settings.hide_emitters:
         origin = _past_emitters(scene, origin, direction)
     limit = UNBOUNDED_DEPTH if settings.max_depth < 0 else settings.max_depth
-    keep = _keeps_records(settings, guide)
+    keep = settings.record_vertices > 0
+    sampler = BsdfSampler() if guide is None else guide
     chunked = n > CHUNK
     lanes = -(-n // CHUNK) * CHUNK if chunked else n
     pad = lanes - n                     # padding lanes start dead
@@ -372,9 +387,9 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
                                                                                   lanes),
                    ids=None if ids is None else jnp.pad(ids, (0, pad)))
     if chunked:
-        step = lambda st: _compacted_bounce(scene, settings, guide, key, st)
+        step = lambda st: _compacted_bounce(scene, settings, sampler, key, st)
     else:
-        step = lambda st: _plain_bounce(scene, settings, guide, key, st)
+        step = lambda st: _plain_bounce(scene, settings, sampler, key, st)
     state = jax.lax.while_loop(lambda st: jnp.any(st.alive) & (st.depth < limit), step, state)
     radiance = state.radiance
     if chunked:   # back to path order
