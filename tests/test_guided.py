@@ -130,14 +130,15 @@ SLOW_AGREEMENT = ([("cornell-box", "improved", "kickstart"), ("cornell-box", "im
 
 # light reaching the floor only through glass: at 1024 spp the image mean's standard error is
 # 0.65–0.8 % (measured), too coarse to see a 2 % error, and at 4096 spp still 0.40 % for
-# `paper` with NEE always (the bound is 0.40 %)
-SLOW_SPP = {"cornell-box-glass": 8192}
+# `paper` with NEE always (the bound is 0.40 %); the Cornell box with NEE off after the
+# kickstart: 0.53 % at 1024 spp
+SLOW_SPP = {"cornell-box-glass": 8192, ("cornell-box", "kickstart"): 2048}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,preset,nee", SLOW_AGREEMENT)
 def test_guided_bundled_scenes_match_mitsuba(name, preset, nee):
-    spp = SLOW_SPP.get(name, 1024)
+    spp = SLOW_SPP.get((name, nee), SLOW_SPP.get(name, 1024))
     assert_matches_mitsuba(guided(name, spp, nee=nee, preset=preset), name, 4 * spp)
 
 

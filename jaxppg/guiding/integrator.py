@@ -13,7 +13,8 @@ Iteration 0 samples the BSDF alone. The final image combines the latest iteratio
 weight in the stats. Compilation (of both pass functions, refine, build, the iteration's
 estimates and the combination) is timed apart from rendering; nothing else is compiled
 inside the timed loop. A render stopped early (`interrupt.Stop`) keeps what it has
-(docs/algorithm.md §9.4).
+(docs/algorithm.md §9.4). Between iterations the render is a `GuidingState` (`_start`
+makes it, `_iteration` advances it by one iteration, `_finish` combines it).
 
 NEE: `never`, `always`, or `kickstart` (on for the first 128 spp; records made while it is on
 get statistical weight ½).
@@ -35,6 +36,7 @@ records of a leaf, in record order, so it cannot be summed: its 6-word samples a
 weights of the combination come from the whole image.
 """
 import collections
+import dataclasses
 import time
 from functools import partial
 from typing import NamedTuple
@@ -400,6 +402,206 @@ def recorded_vertices(settings: PathSettings, params: GuidingParameters) -> int:
     return max(1, settings.max_depth - 1)
 
 
+class _Run(NamedTuple):
+    """What stays fixed through one guided render."""
+    scene: object
+    params: GuidingParameters
+    settings: PathSettings
+    nee: str
+    seed: int
+    spp: object                 # the spp budget (None: a time budget)
+    seconds: object             # the time budget (None: an spp budget)
+    compiled: _Compiled
+    tiles: dict                 # learning (True) and final (False) iterations' `tiles.Tiles`
+    mesh: object
+    kickstart_passes: int       # passes traced with NEE on (``kickstart``)
+    stop: interrupt.Stop
+    bar: object
+    elapsed: object             # render seconds so far (compilation left out)
+
+
+@dataclasses.dataclass
+class GuidingState:
+    """A guided render between iterations: the SD-tree, the plan of passes per iteration
+    (None: a time budget; the automatic stop shortens it), the latest iterations' estimates
+    (those the combination can weight), σ² and the stats of every iteration, and counts."""
+    tree: sdtree.SDTree
+    plan: object
+    kept: collections.deque
+    variances: list = dataclasses.field(default_factory=list)
+    iterations: list = dataclasses.field(default_factory=list)
+    done_passes: int = 0
+    rays: int = 0
+    rejected: list = dataclasses.field(default_factory=list)
+    rejected_samples: int = 0
+    cut: object = None          # why the render ended early (None: it did not)
+
+
+def _start(scene, params: GuidingParameters, spp, seconds, nee, seed, progress, tree_config, stop,
+           devices, reduction):
+    """Check the options, plan and compile the render: ``(run, state)``."""
+    if nee not in ("never", "always", "kickstart"):
+        raise JaxppgError(f"nee {nee!r}: choose never, always or kickstart")
+    stop = stop if stop is not None else interrupt.Stop()
+    base = path_settings(scene, "never" if nee == "never" else "always")
+    settings = base._replace(record_vertices=recorded_vertices(base, params))
+    spp = sample_budget(scene, spp, seconds)
+    num_pixels, m = scene.width * scene.height, params.spp_per_pass
+    config = tree_config or sdtree.SDTreeConfig()
+    tiles = {True: tile_ops.tiles_for(num_pixels, m, MAX_LEARNING_PATHS),
+             False: tile_ops.tiles_for(num_pixels, m, MAX_PATHS_PER_LAUNCH)}
+    tree_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(
+        jax.eval_shape(lambda: sdtree.new(scene.bbox_min, scene.bbox_max, config))))
+    memory.check_fits(scene, memory.guided_bytes(num_pixels, MAX_PATHS_PER_LAUNCH, tree_bytes,
+                                                 combine.INVERSEVAR_ITERATIONS))
+    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
+    mesh = mesh_ops.mesh(devices)
+    if reduction not in REDUCTIONS:
+        raise JaxppgError(f"reduction {reduction!r}: choose one of {', '.join(REDUCTIONS)}")
+    plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
+    compiled = _Compiled(scene, settings, params, tree, film_ops.empty_film(num_pixels), jax.random.key(seed),
+                         _batch_size(num_pixels, m, MAX_LEARNING_PATHS,
+                                     None if plan is None else max(plan[:-1], default=1)),
+                         _batch_size(num_pixels, m, MAX_PATHS_PER_LAUNCH,
+                                     None if plan is None else plan[-1]), tiles, mesh, reduction)
+    compiled.before_rendering(learning=plan is None or len(plan) > 1,
+                              iterations=None if plan is None else min(len(plan), combine.INVERSEVAR_ITERATIONS),
+                              stop=stop)
+    bar = progress if progress is not None else Progress(None if plan is None else sum(plan) * m, seconds)
+    t_start, compiled_before = time.perf_counter(), compiled.seconds
+    elapsed = lambda: time.perf_counter() - t_start - (compiled.seconds - compiled_before)
+    run = _Run(scene, params, settings, nee, seed, spp, seconds, compiled, tiles, mesh,
+               KICKSTART_SPP // m if nee == "kickstart" else 0, stop, bar, elapsed)
+    state = GuidingState(tree=compiled.place(tree), plan=plan,
+                         kept=collections.deque(maxlen=combine.INVERSEVAR_ITERATIONS))
+    return run, state
+
+
+def _iteration_size(run: _Run, state: GuidingState, k: int):
+    """Iteration k's ``(passes, final)``: from the plan; with a time budget 2^k passes, and
+    final when a twice-as-long iteration after it would not fit (it then renders until
+    the time is spent)."""
+    if state.plan is not None:
+        return state.plan[k], k == len(state.plan) - 1
+    elapsed, done = run.elapsed(), state.done_passes
+    return 2 ** k, distributed.agree(done > 0 and run.seconds - elapsed < 3 * 2 ** k * elapsed / done)
+
+
+def _time_spent(run: _Run) -> bool:
+    return distributed.agree(run.seconds is not None and run.elapsed() >= run.seconds)
+
+
+def _trace_iteration(run: _Run, state: GuidingState, tree, tables, film, passes, final, built):
+    """An iteration's passes, in steps of as many as a call (on every device) takes, and
+    over the tiles: ``(tree, film, tallies)``. Ends early, setting ``state.cut``, when a
+    stop is requested or a learning iteration runs past the time budget."""
+    m, nee, compiled = run.params.spp_per_pass, run.nee, run.compiled
+    tallies, p = [], 0
+
+    def more():
+        if final and state.plan is None:
+            return p == 0 or not _time_spent(run)
+        return p < passes
+
+    while state.cut is None and more():
+        # a batch's passes share NEE on/off (kickstart) and, learning, the α they sample with
+        nee_on = nee == "always" or state.done_passes < run.kickstart_passes
+        step = compiled.size[not final] * mesh_ops.size(run.mesh)
+        if state.plan is not None or not final:
+            step = min(step, passes - p)
+        if 0 < run.kickstart_passes - state.done_passes:
+            step = min(step, run.kickstart_passes - state.done_passes)
+        record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
+        for tile in range(run.tiles[not final].count):
+            if distributed.agree(bool(run.stop)):
+                state.cut = distributed.stop_reason(run.stop)
+            elif _time_spent(run) and not final and state.done_passes > 0:
+                state.cut = "time budget"     # a learning iteration ran past the budget
+            if state.cut is not None or (final and p > 0 and _time_spent(run)):
+                break
+            tree, launched, tally, rejected = compiled.run_passes(
+                not final, tree, tables, film, state.done_passes, step, tile, built, nee_on, record_weight)
+            if not interrupt.wait(launched.samples, distributed.own_stop(run.stop)):
+                state.cut = run.stop.reason
+                break
+            film = launched
+            state.rejected.append(rejected)
+            tallies.append(tally)
+        if state.cut is None:
+            p += step
+            state.done_passes += step
+            run.bar.update(state.done_passes * m)
+    return tree, film, tallies
+
+
+def _iteration(run: _Run, state: GuidingState, k: int) -> bool:
+    """Iteration k (refine, trace, build), its estimates kept and its stats recorded;
+    False when it traced nothing (the render was cut before it began)."""
+    compiled, params = run.compiled, run.params
+    passes, final = _iteration_size(run, state, k)
+    t_iter, compile_before = time.perf_counter(), compiled.seconds
+    tree, refine_stats = refine.refine(state.tree, k, params.spp_per_pass, params.s_tree_threshold,
+                                       params.d_tree_threshold)
+    tree, film, tallies = _trace_iteration(run, state, tree, compiled.tables()(tree), compiled.empty_film(),
+                                           passes, final, np.bool_(k > 0))
+    state.tree = tree
+    if not tallies:
+        return False
+    recorded = float(compiled.recorded_weight()(tree)) if not final else 0.0
+    if not final and state.cut is None:
+        state.tree = refine.build(tree)
+    film = compiled.iteration_film(film)
+    state.kept.append(compiled.estimates()(film))
+    state.variances.append(float(state.kept[-1].sigma2))
+    leaves, nodes = map(int, compiled.tree_size()(state.tree))
+    state.rays += sum(int(t.rays) for t in tallies)
+    state.rejected_samples += int(film.rejected)
+    alpha_count = sum(int(t.vertices) for t in tallies)
+    alpha_sum = sum(float(t.alpha_sum) for t in tallies)
+    variance = state.variances[-1]
+    state.iterations.append({
+        "spp": int(np.asarray(film.samples).min()),
+        "seconds": time.perf_counter() - t_iter - (compiled.seconds - compile_before),
+        "variance": variance if np.isfinite(variance) else None,
+        "mean_bsdf_fraction": alpha_sum / alpha_count if alpha_count else None,
+        "stree_leaves": leaves, "dtree_nodes": nodes, "recorded_weight": recorded,
+        "stree_overflow": bool(refine_stats.spatial_overflow), "dtree_overflow": bool(refine_stats.dir_overflow)})
+    return not final
+
+
+def _automatic_stop(run: _Run, state: GuidingState, k: int):
+    """``automatic`` combination: after k iterations, the next one becomes the final one
+    (all the passes left) when learning did not pay for its samples (`schedule.stop_learning`)."""
+    if run.params.sample_combination == "automatic" and state.plan is not None:
+        left = sum(state.plan[k:])
+        if schedule.stop_learning(state.variances, state.plan[:k], left):
+            state.plan = state.plan[:k] + [left]
+
+
+def _finish(run: _Run, state: GuidingState) -> GuidedRender:
+    """The kept iterations combined (by inverse variance when the render was cut short,
+    whatever the mode), and the render's stats."""
+    if not state.kept:
+        raise interrupt.NothingRendered(state.cut)
+    params, scene = run.params, run.scene
+    mode = params.sample_combination if state.cut is None else "inversevar"
+    image, variance, weights = run.compiled.combination(len(state.kept), mode)(list(state.kept))
+    jax.block_until_ready((image, variance))
+    render_seconds = run.elapsed()
+    run.bar.close()
+    weights = np.asarray(weights).mean(axis=1)
+    older = len(state.iterations) - len(state.kept)
+    for i, it in enumerate(state.iterations):
+        it["weight"] = float(weights[i - older]) if i >= older else 0.0
+    stats = run_stats(scene, "ppg", run.settings, _samples_taken(state.iterations, state.kept), run.spp,
+                      state.cut, run.compiled.seconds, render_seconds, run.nee, run.seed, state.rays, run.mesh)
+    stats.update(rejected_samples=state.rejected_samples, rejected_records=sum(int(r) for r in state.rejected),
+                 iterations=state.iterations,
+                 parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
+    as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, scene.width, scene.height)), posinf=0.0)
+    return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=state.tree)
+
+
 def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="never", seed=0,
                progress=None, tree_config=None, stop=None, devices=None, reduction="sum"):
     """Render with the guided integrator (see `GuidedRender` for what it returns).
@@ -411,144 +613,10 @@ def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="ne
     of passes is split over them and their records train the tree together (``reduction``:
     ``sum`` or ``gather``, `_train_on_devices`).
     """
-    if nee not in ("never", "always", "kickstart"):
-        raise JaxppgError(f"nee {nee!r}: choose never, always or kickstart")
-    stop = stop if stop is not None else interrupt.Stop()
-    base = path_settings(scene, "never" if nee == "never" else "always")
-    settings = base._replace(record_vertices=recorded_vertices(base, params))
-    spp = sample_budget(scene, spp, seconds)
-    width, height = scene.width, scene.height
-    num_pixels, m = width * height, params.spp_per_pass
-    config = tree_config or sdtree.SDTreeConfig()
-    tiles = {True: tile_ops.tiles_for(num_pixels, m, MAX_LEARNING_PATHS),
-             False: tile_ops.tiles_for(num_pixels, m, MAX_PATHS_PER_LAUNCH)}
-    tree_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(
-        jax.eval_shape(lambda: sdtree.new(scene.bbox_min, scene.bbox_max, config))))
-    memory.check_fits(scene, memory.guided_bytes(num_pixels, MAX_PATHS_PER_LAUNCH, tree_bytes,
-                                                 combine.INVERSEVAR_ITERATIONS))
-    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
-    root = jax.random.key(seed)
-    film = film_ops.empty_film(num_pixels)
-    mesh = mesh_ops.mesh(devices)
-    if reduction not in REDUCTIONS:
-        raise JaxppgError(f"reduction {reduction!r}: choose one of {', '.join(REDUCTIONS)}")
-
-    plan = None if seconds is not None else schedule.passes_per_iteration(spp, m)
-    total_passes = None if plan is None else sum(plan)
-    compiled = _Compiled(scene, settings, params, tree, film, root,
-                         _batch_size(num_pixels, m, MAX_LEARNING_PATHS,
-                                     None if plan is None else max(plan[:-1], default=1)),
-                         _batch_size(num_pixels, m, MAX_PATHS_PER_LAUNCH,
-                                     None if plan is None else plan[-1]), tiles, mesh, reduction)
-    compiled.before_rendering(learning=plan is None or len(plan) > 1,
-                              iterations=None if plan is None else min(len(plan), combine.INVERSEVAR_ITERATIONS),
-                              stop=stop)
-    bar = progress if progress is not None else Progress(None if plan is None else total_passes * m, seconds)
-    # the latest iterations' estimates (those the combination can weight), σ² of all
-    kept = collections.deque(maxlen=combine.INVERSEVAR_ITERATIONS)
-    variances, iterations = [], []
-    done_passes, rays, rejected, rejected_samples, k, cut = 0, 0, [], 0, 0, None
-    t_start, compiled_before = time.perf_counter(), compiled.seconds
-    elapsed = lambda: time.perf_counter() - t_start - (compiled.seconds - compiled_before)
-    tree = compiled.place(tree)
-    kickstart_passes = KICKSTART_SPP // m if nee == "kickstart" else 0
-    while cut is None:
-        if plan is not None:
-            passes, final = plan[k], k == len(plan) - 1
-        else:
-            # time budget: the final iteration is the one after which a twice-as-long one
-            # would not fit; it renders until the time is spent
-            passes = 2 ** k
-            final = distributed.agree(done_passes > 0 and seconds - elapsed() < 3 * passes * elapsed() / done_passes)
-        t_iter = time.perf_counter()
-        compile_before = compiled.seconds
-        tree, refine_stats = refine.refine(tree, k, m, params.s_tree_threshold, params.d_tree_threshold)
-        built = np.bool_(k > 0)
-        tables = compiled.tables()(tree)
-        film = compiled.empty_film()
-        batch_tiles = tiles[not final]
-        tallies, p = [], 0
-
-        def time_spent():
-            return distributed.agree(seconds is not None and elapsed() >= seconds)
-
-        def more():
-            if final and plan is None:
-                return p == 0 or not time_spent()
-            return p < passes
-
-        while cut is None and more():
-            # a batch's passes share NEE on/off (kickstart) and, learning, the α they sample with
-            nee_on = nee == "always" or done_passes < kickstart_passes
-            step = compiled.size[not final] * mesh_ops.size(mesh)
-            if plan is not None or not final:
-                step = min(step, passes - p)
-            if 0 < kickstart_passes - done_passes:
-                step = min(step, kickstart_passes - done_passes)
-            record_weight = 0.5 if nee == "kickstart" and nee_on else 1.0
-            for tile in range(batch_tiles.count):
-                if distributed.agree(bool(stop)):
-                    cut = distributed.stop_reason(stop)
-                elif time_spent() and not final and done_passes > 0:
-                    cut = "time budget"     # a learning iteration ran past the budget
-                if cut is not None or (final and p > 0 and time_spent()):
-                    break
-                tree, launched, tally, rej = compiled.run_passes(
-                    not final, tree, tables, film, done_passes, step, tile, built, nee_on, record_weight)
-                if not interrupt.wait(launched.samples, distributed.own_stop(stop)):
-                    cut = stop.reason
-                    break
-                film = launched
-                rejected.append(rej)
-                tallies.append(tally)
-            if cut is None:
-                p += step
-                done_passes += step
-                bar.update(done_passes * m)
-        if not tallies:
-            break
-        recorded = float(compiled.recorded_weight()(tree)) if not final else 0.0
-        if not final and cut is None:
-            tree = refine.build(tree)
-        film = compiled.iteration_film(film)
-        kept.append(compiled.estimates()(film))
-        variances.append(float(kept[-1].sigma2))
-        leaves, nodes = map(int, compiled.tree_size()(tree))
-        rays += sum(int(t.rays) for t in tallies)
-        rejected_samples += int(film.rejected)
-        alpha_count = sum(int(t.vertices) for t in tallies)
-        alpha_sum = sum(float(t.alpha_sum) for t in tallies)
-        iter_seconds = time.perf_counter() - t_iter - (compiled.seconds - compile_before)
-        iterations.append({"spp": int(np.asarray(film.samples).min()), "seconds": iter_seconds,
-                           "variance": variances[-1] if np.isfinite(variances[-1]) else None,
-                           "mean_bsdf_fraction": alpha_sum / alpha_count if alpha_count else None,
-                           "stree_leaves": leaves, "dtree_nodes": nodes, "recorded_weight": recorded,
-                           "stree_overflow": bool(refine_stats.spatial_overflow),
-                           "dtree_overflow": bool(refine_stats.dir_overflow)})
+    run, state = _start(scene, params, spp, seconds, nee, seed, progress, tree_config, stop, devices,
+                        reduction)
+    k = 0
+    while state.cut is None and _iteration(run, state, k):
         k += 1
-        if final:
-            break
-        if params.sample_combination == "automatic" and plan is not None:
-            left = sum(plan[k:])
-            if schedule.stop_learning(variances, plan[:k], left):
-                plan = plan[:k] + [left]
-    if not kept:
-        raise interrupt.NothingRendered(cut)
-    # a render cut short combines what it has by inverse variance, whatever the mode
-    mode = params.sample_combination if cut is None else "inversevar"
-    combination = compiled.combination(len(kept), mode)
-    image, variance, weights = combination(list(kept))
-    jax.block_until_ready((image, variance))
-    render_seconds = elapsed()
-    bar.close()
-    weights = np.asarray(weights).mean(axis=1)
-    for i, it in enumerate(iterations):
-        j = i - (len(iterations) - len(kept))
-        it["weight"] = float(weights[j]) if j >= 0 else 0.0
-    stats = run_stats(scene, "ppg", settings, _samples_taken(iterations, kept), spp, cut, compiled.seconds,
-                      render_seconds, nee, seed, rays, mesh)
-    stats.update(rejected_samples=rejected_samples, rejected_records=sum(int(r) for r in rejected),
-                 iterations=iterations,
-                 parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
-    as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, width, height)), posinf=0.0)
-    return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=tree)
+        _automatic_stop(run, state, k)
+    return _finish(run, state)
