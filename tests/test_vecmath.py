@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxppg import vecmath
+from jaxppg import backend, vecmath
 
 
 def test_atan2_matches_numpy_in_every_octant_and_on_the_axes():
@@ -13,7 +13,7 @@ def test_atan2_matches_numpy_in_every_octant_and_on_the_axes():
                      [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [1e-30, 1.0], [1.0, 1e-30]]).T
     y, x = np.concatenate([y, axes[0]]), np.concatenate([x, axes[1]])
     y32, x32 = y.astype(np.float32), x.astype(np.float32)
-    got = np.asarray(vecmath.atan2(jnp.asarray(y32), jnp.asarray(x32)), np.float64)
+    got = np.asarray(backend.atan2(jnp.asarray(y32), jnp.asarray(x32)), np.float64)
     want = np.arctan2(y32.astype(np.float64), x32.astype(np.float64))
     # float32 rounding of the result near ±π is 2.4e-7; the argument reduction adds ~1 ulp
     assert np.max(np.abs(got - want)) < 4e-7
@@ -21,19 +21,19 @@ def test_atan2_matches_numpy_in_every_octant_and_on_the_axes():
 
 def test_sincos_2pi_matches_numpy():
     u = np.concatenate([np.linspace(0.0, 1.0, 100001), [0.125, 0.25, 0.375, 0.5, 0.75]]).astype(np.float32)
-    c, s = (np.asarray(a, np.float64) for a in vecmath.sincos_2pi(jnp.asarray(u)))
+    c, s = (np.asarray(a, np.float64) for a in backend.sincos_2pi(jnp.asarray(u)))
     phi = 2 * np.pi * u.astype(np.float64)
     assert np.max(np.abs(c - np.cos(phi))) < 2e-7 and np.max(np.abs(s - np.sin(phi))) < 2e-7
 
 
 def test_take_by_selects_equals_the_gather():
     rng = np.random.default_rng(1)
-    for size in (1, 3, vecmath.SELECT_MAX, vecmath.SELECT_MAX + 1):
+    for size in (1, 3, backend.SELECT_MAX, backend.SELECT_MAX + 1):
         table = jnp.asarray(rng.normal(size=(3, size)), jnp.float32)
         index = jnp.asarray(rng.integers(0, size + 2, (5, 7)), jnp.int32)   # beyond the end: clamped
         want = np.asarray(table)[:, np.clip(np.asarray(index), 0, size - 1)]
-        np.testing.assert_array_equal(np.asarray(vecmath.take(table, index)), want)
-        np.testing.assert_array_equal(np.asarray(vecmath.take(table[0], index)), want[0])
+        np.testing.assert_array_equal(np.asarray(backend.take(table, index)), want)
+        np.testing.assert_array_equal(np.asarray(backend.take(table[0], index)), want[0])
 
 
 def test_pow2_is_exact_over_the_normal_exponents():
@@ -64,7 +64,7 @@ def test_uniform_rows_are_uniform_and_uncorrelated():
                                         (70_000, 1.0)])   # one word, part words, many rows of words
 def test_running_count_is_the_inclusive_cumulative_sum(n, fraction):
     mask = np.random.default_rng(n).random(n) < fraction
-    got = np.asarray(vecmath.running_count(jnp.asarray(mask)))
+    got = np.asarray(backend.running_count(jnp.asarray(mask)))
     assert got.dtype == np.int32
     np.testing.assert_array_equal(got, np.cumsum(mask))
 

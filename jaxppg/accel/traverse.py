@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .. import vecmath
+from .. import backend
 from . import embree, triangle
 
 BOX_SLACK = 1.0 + 4.0 * 2.0 ** -23   # widens slab exits against rounding (Ize 2013)
@@ -227,7 +227,7 @@ def intersect(accel: Accel, o, d, tmax) -> Hit:
         prim = embree.closest_prim(accel.geometry, o, d, t)
     else:
         prim = (_brute if accel.method == "brute" else _bvh)(accel, o, d, rs, t, False)[1]
-    return vecmath.once(_winner, accel.tris, o, d, rs, prim)
+    return backend.once(_winner, accel.tris, o, d, rs, prim)
 
 
 def _winner(tris, o, d, rs, prim):

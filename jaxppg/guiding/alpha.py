@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from .. import vecmath
+from .. import backend, vecmath
 
 LOSSES = ("none", "kl", "var")
 LEARNING_RATE = 0.01
@@ -203,7 +203,7 @@ def train(state: LeafState, samples: SelectionSamples, loss: str) -> LeafState:
 
     def trained(st, index):
         at = jax.lax.dynamic_slice_in_dim(order, index * TRAIN_SLICE, TRAIN_SLICE)
-        records = jax.tree.map(lambda a: vecmath.take(a, at), samples)
+        records = jax.tree.map(lambda a: backend.take(a, at), samples)
         beyond = index * TRAIN_SLICE + jnp.arange(TRAIN_SLICE) >= live
         return _train_slice(st, records._replace(weight=jnp.where(beyond, 0.0, records.weight)), loss)
 

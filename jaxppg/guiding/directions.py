@@ -10,7 +10,7 @@ is pulled in by one ulp) so that a quadtree descent never steps outside the squa
 import jax.numpy as jnp
 import numpy as np
 
-from ..vecmath import atan2, sincos_2pi
+from ..backend import atan2, sincos_2pi
 
 FOUR_PI = 4.0 * jnp.pi
 INV_FOUR_PI = 1.0 / FOUR_PI

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend, vecmath
 from ..errors import JaxppgError
 from . import alpha
 from .directions import INV_FOUR_PI, ONE_MINUS, from_square, to_square
@@ -207,7 +207,7 @@ def leaf_of(tree, p, grid=None):
     """Leaf index ``[N]`` containing cube-unit points ``p [3, N]``: a while loop over depth,
     from the root, or with ``grid`` (`leaf_grid` of this tree) from the point's grid cell, so
     only lanes in leaves deeper than `GRID_DEPTH` descend."""
-    cells = vecmath.once(_spatial_cells, p)
+    cells = backend.once(_spatial_cells, p)
     if grid is None:
         return _spatial_descent(tree, cells, jnp.zeros(p.shape[1], jnp.int32), 0)
     top = (cells >> _GRID_SHIFT).astype(jnp.int32)
@@ -310,7 +310,7 @@ def descend(pool, root, cells, depth_limit=MAX_DIR_DEPTH, seed=None, drawing=Non
         shift = (bits - 1 - i).astype(jnp.uint32)
         q = (((cells[0] >> shift) & 1) + 2 * ((cells[1] >> shift) & 1)).astype(jnp.int32)
         if drawing is not None:
-            r = vecmath.once(stream_uniform, seed, i)    # vectorised, apart from the gathers
+            r = backend.once(stream_uniform, seed, i)    # vectorised, apart from the gathers
             half, side = thresholds
             upper = (r >= half[_unsigned(node)]).astype(jnp.int32)
             drawn = 2 * upper + (r >= side[_unsigned(2 * node + upper)]).astype(jnp.int32)
@@ -348,7 +348,7 @@ def _place(pool, slot, seed):
     """A point uniform in leaf quadrant ``slot`` (its lower corner from the node's ``corner``),
     by the stream uniforms that follow the levels'."""
     node = slot >> 2
-    return _place_at(slot, pool.depth[node], vecmath.take(pool.corner, node), seed)
+    return _place_at(slot, pool.depth[node], backend.take(pool.corner, node), seed)
 
 
 def _place_at(slot, depth, corner, seed):
@@ -386,8 +386,8 @@ def pdf(tree, leaf, w, tables=None):
     `sampling_tables`, computed here when not given (a caller that queries many batches of
     one tree passes them)."""
     tables = sampling_tables(tree) if tables is None else tables
-    root, norm = vecmath.once(_leaf_trees, tree, tables, leaf)
-    uv = vecmath.once(to_square, w)
+    root, norm = backend.once(_leaf_trees, tree, tables, leaf)
+    uv = backend.once(to_square, w)
     p = _square_density(tree.sampling, leaf_quadrant(tree.sampling, root, uv), norm)
     return jnp.where(norm > 0, p, 1.0) * INV_FOUR_PI
 
@@ -405,15 +405,15 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
     u = jnp.clip(u, 0.0, ONE_MINUS)
     pool = tree.sampling
     tables = sampling_tables(tree) if tables is None else tables
-    root, norm = vecmath.once(_leaf_trees, tree, tables, leaf)
-    given = vecmath.once(to_square, w)
-    seed = vecmath.once(lane_seed, u)
+    root, norm = backend.once(_leaf_trees, tree, tables, leaf)
+    given = backend.once(to_square, w)
+    seed = backend.once(lane_seed, u)
     slot = descend(pool, root, _cells(given), seed=seed, drawing=sampling,
                    thresholds=(tables.half, tables.side))
 
     def gathered(slot):   # apart from the arithmetic below, which then runs vectorised
         node = slot >> 2
-        return pool.sums.reshape(-1)[slot], pool.depth[node], vecmath.take(pool.corner, node)
+        return pool.sums.reshape(-1)[slot], pool.depth[node], backend.take(pool.corner, node)
 
     def square_point(slot, depth, corner):
         drawn = jnp.where((norm > 0)[None, :], _place_at(slot, depth, corner, seed), u)
@@ -421,11 +421,11 @@ def sample_or_pdf(tree, leaf, u, w, sampling, tables=None):
 
     def finish(slot, s, depth, corner):
         # the point once: inside the [3, N] direction XLA would place it once per coordinate
-        point = vecmath.once(square_point, slot, depth, corner)
+        point = backend.once(square_point, slot, depth, corner)
         p = jnp.where(norm > 0, _leaf_density(s, depth, norm), 1.0) * INV_FOUR_PI
         return jnp.where(sampling, from_square(point), w), p
 
-    return vecmath.once(finish, slot, *vecmath.once(gathered, slot))
+    return backend.once(finish, slot, *backend.once(gathered, slot))
 
 
 @jax.jit

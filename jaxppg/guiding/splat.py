@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend, vecmath
 from ..errors import JaxppgError
 from .directions import ONE_MINUS, to_square
 from .sdtree import MAX_DIR_DEPTH, leaf_grid, leaf_of, leaf_quadrant, to_cube
@@ -147,7 +147,7 @@ def _enqueue(pool, queue, walk, start, corner, side, energy):
     capacity = queue.cells.shape[1]
     pool, queue = jax.lax.cond(queue.count + n > capacity, _flush, lambda p, q: (p, q), pool, queue)
     lane = jnp.arange(walk.shape[0], dtype=jnp.int32)
-    at = jnp.where(walk, queue.count + vecmath.running_count(walk) - 1, capacity + lane)
+    at = jnp.where(walk, queue.count + backend.running_count(walk) - 1, capacity + lane)
     columns = jnp.concatenate([jax.lax.bitcast_convert_type(start, jnp.float32)[None], corner,
                                side[None], energy[None]])
     cells = queue.cells.at[:, at].set(columns, mode="drop", unique_indices=True)
@@ -181,13 +181,13 @@ def _dir_walk(pool, queue):
     def footprint(cell):
         """Per lane: the walk's start node, the corner of its footprint (v taken within 1/2
         of the cell: the copy of v's wrap there, so that no wrap is left), side and energy."""
-        start_bits, fu, fv, s, energy = vecmath.take(queue.cells, cell)
+        start_bits, fu, fv, s, energy = backend.take(queue.cells, cell)
         start = jax.lax.bitcast_convert_type(start_bits, jnp.int32)
         return start, jnp.stack([fu, fv + jnp.round(pool.corner[1, start] - fv)]), s, energy
 
     def quadrants(node, f, s):
         """Per quadrant of the lane's node (``[4, N]`` each): overlap, child, wholly covered."""
-        lo = vecmath.take(pool.corner, node)
+        lo = backend.take(pool.corner, node)
         h = vecmath.pow2(-pool.depth[node])                        # quadrant side
         ov_u = [_overlap(f[0], f[0] + s, lo[0] + i * h, lo[0] + (i + 1) * h) for i in (0, 1)]
         ov_v = [_overlap(f[1], f[1] + s, lo[1] + i * h, lo[1] + (i + 1) * h) for i in (0, 1)]
@@ -199,7 +199,7 @@ def _dir_walk(pool, queue):
         sums, code, cell = st
         take = (code < 0) & (cell + lanes < count)
         cell = jnp.where(take, cell + lanes, cell)
-        start, f_lane, s_lane, e_lane = vecmath.once(footprint, cell)
+        start, f_lane, s_lane, e_lane = backend.once(footprint, cell)
         code = jnp.where(take, 16 * start, code)
         done = code < 0
         node, slot, entered = jnp.maximum(code, 0) >> 4, (code >> 1) & 7, (code & 1) == 1
@@ -231,7 +231,7 @@ def _dir_box(pool, queue, root, uv, energy, active):
     s = _side(depth)
     f = _dir_footprint(uv, s)
     # once: XLA would recompute the cells inside each consumer (splat, walk mask, queue)
-    area, node, q, ch = vecmath.once(_dir_cells, pool, root, uv, f, depth, (own_node, own_q))
+    area, node, q, ch = backend.once(_dir_cells, pool, root, uv, f, depth, (own_node, own_q))
     covered = area >= s * s
     pool = pool._replace(sums=_add_quadrant(pool.sums, node, q, energy * area / (s * s),
                                             active & (area > 0) & ((ch < 0) | covered)))
@@ -269,7 +269,7 @@ def _leaf_record(tree, queue, leaf, uv, energy, weight, active, directional_filt
 
 
 def _leaf_extent(tree, leaf):
-    return vecmath.take(tree.s_hi, leaf) - vecmath.take(tree.s_lo, leaf)
+    return backend.take(tree.s_hi, leaf) - backend.take(tree.s_lo, leaf)
 
 
 def _spatial_footprint(p, ext):
@@ -281,7 +281,7 @@ def _jittered(tree, p, leaf, key):
     """The stochastic spatial filter's point: ``p`` moved uniformly within the footprint
     (the size of its ``leaf``, kept inside the cube)."""
     # once: in a kernel with the gathers, XLA on CPU would run the arithmetic as scalar code
-    ext = vecmath.once(_leaf_extent, tree, leaf)
+    ext = backend.once(_leaf_extent, tree, leaf)
     return jnp.clip(_spatial_footprint(p, ext) + ext * vecmath.uniform(key, p.shape), 0.0, ONE_MINUS)
 
 
@@ -388,15 +388,15 @@ def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, 
         tree, queue = carry
         at = _lanes(order, c, size)
         # once: in a kernel with the gathers, XLA on CPU would run their consumers as scalar code
-        x_c, w_c, e_c, weight_c = vecmath.once(
-            lambda at: [vecmath.take(a, at) for a in (x, w, energy, weight)], at)
+        x_c, w_c, e_c, weight_c = backend.once(
+            lambda at: [backend.take(a, at) for a in (x, w, energy, weight)], at)
         p = to_cube(tree, jnp.where(active[None, :], x_c, 0.0))
         # once: XLA would map the directions again inside each consumer of uv
-        uv = vecmath.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), w_c)
+        uv = backend.once(lambda w: to_square(jnp.where(active[None, :], w, 0.0)), w_c)
         here = leaf_of(tree, p, grid) if leaf is None else leaf[at]
         if spatial_filter == "stochastic":
             # once: XLA would recompute the jitter inside each consumer (lookup, output)
-            p = vecmath.once(_jittered, tree, p, here, jax.random.fold_in(k_s, c))
+            p = backend.once(_jittered, tree, p, here, jax.random.fold_in(k_s, c))
             here = leaf_of(tree, p, grid)
         return _spatial_record(tree, queue, p, here, uv, e_c, weight_c, active, spatial_filter,
                                directional_filter, jax.random.fold_in(k_d, c))

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend, vecmath
 from ..accel import Hit
 from . import warp
 
@@ -128,8 +128,8 @@ def _uv(a, o, d, hit):
     """``hit`` with the uv of an analytic hit in (b1, b2) (skipped when no ray hit one)."""
     def with_uv(hit):
         k = jnp.clip(hit.prim - a.first, 0, a.kind.shape[0] - 1)
-        local = _affine(vecmath.take(a.to_object, k), surface(a, hit.prim, o, d, hit.t)[0])
-        sphere = vecmath.take(a.kind, k) == SPHERE
+        local = _affine(backend.take(a.to_object, k), surface(a, hit.prim, o, d, hit.t)[0])
+        sphere = backend.take(a.kind, k) == SPHERE
         phi = jnp.arctan2(local[1], local[0]) * (0.5 / jnp.pi)
         phi = jnp.where(phi < 0, phi + 1.0, phi)
         length = jnp.sqrt(vecmath.dot(local, local))
@@ -153,12 +153,12 @@ def surface(a: Analytic, prim, o, d, t):
     rays: a sphere's hit re-projected onto it, p = c + r n, n = ±(o + t d − c) / |…|; a
     disk's p = o + t d with its normal."""
     k = jnp.clip(prim - a.first, 0, a.kind.shape[0] - 1)
-    center, radius, sign = vecmath.take(a.center, k), vecmath.take(a.radius, k), vecmath.take(a.sign, k)
+    center, radius, sign = backend.take(a.center, k), backend.take(a.radius, k), backend.take(a.sign, k)
     along = o + t * d
     radial = vecmath.normalize(along - center)
-    sphere = vecmath.take(a.kind, k) == SPHERE
+    sphere = backend.take(a.kind, k) == SPHERE
     p = jnp.where(sphere, center + radius * radial, along)
-    n = jnp.where(sphere, sign * radial, vecmath.take(a.normal, k))
+    n = jnp.where(sphere, sign * radial, backend.take(a.normal, k))
     return p, n
 
 
@@ -184,8 +184,8 @@ def sample_point(a: Analytic, k, p, u):
     A sphere seen from outside is sampled uniformly in the cone it subtends (as Mitsuba 3
     does), pdf 1 / (2π (1 − cos θ_max)); from inside, and a disk always, uniformly by area,
     pdf d² / (A |cos θ_q|)."""
-    center, radius, sign = vecmath.take(a.center, k), vecmath.take(a.radius, k), vecmath.take(a.sign, k)
-    sphere = vecmath.take(a.kind, k) == SPHERE
+    center, radius, sign = backend.take(a.center, k), backend.take(a.radius, k), backend.take(a.sign, k)
+    sphere = backend.take(a.kind, k) == SPHERE
     cos_max, sin2_max, dist2 = _cone(center, radius, p)
     outside = sphere & (dist2 > jnp.square(radius * (1.0 + jnp.where(sign < 0, 1.0, -1.0) * _INSIDE)))
     # the cone: θ from the axis towards the centre, then the sphere point it aims at
@@ -200,17 +200,17 @@ def sample_point(a: Analytic, k, p, u):
     cone_dir = ring[0] * s + ring[1] * t + ring[2] * axis
     # by area: a sphere's uniform direction, a disk's uniform point (r = √u₀)
     sphere_dir = warp.uniform_sphere(u)
-    cos_phi, sin_phi = vecmath.sincos_2pi(u[1])
+    cos_phi, sin_phi = backend.sincos_2pi(u[1])
     r = jnp.sqrt(u[0])
     disk_local = jnp.stack([r * cos_phi, r * sin_phi, jnp.zeros_like(r)])
-    disk_q = _affine(vecmath.take(a.to_world, k), disk_local)
+    disk_q = _affine(backend.take(a.to_world, k), disk_local)
     radial = jnp.where(outside, cone_dir, sphere_dir)
     q = jnp.where(sphere, center + radius * radial, disk_q)
-    n = jnp.where(sphere, sign * radial, vecmath.take(a.normal, k))
+    n = jnp.where(sphere, sign * radial, backend.take(a.normal, k))
     to_q = q - p
     d2 = vecmath.dot(to_q, to_q)
     cos_q = jnp.abs(vecmath.dot(n, to_q)) / jnp.sqrt(jnp.maximum(d2, 1e-30))
-    by_area = d2 / (vecmath.take(a.area, k) * jnp.maximum(cos_q, 1e-30))
+    by_area = d2 / (backend.take(a.area, k) * jnp.maximum(cos_q, 1e-30))
     cone_pdf = 1.0 / (2.0 * jnp.pi * jnp.maximum(1.0 - cos_max, 1e-30))
     return q, n, jnp.where(outside, cone_pdf, jnp.where(cos_q > 0, by_area, 0.0))
 
@@ -219,13 +219,13 @@ def direction_pdf(a: Analytic, k, p, q, n):
     """The density `sample_point` gives the direction from ``p`` to the point ``q`` (normal
     ``n``) on shapes ``k``: as Mitsuba 3's ``pdf_direction``, the cone's where p is outside
     the sphere (sin θ_max < 1 − ε), else by area."""
-    center, radius = vecmath.take(a.center, k), vecmath.take(a.radius, k)
-    sphere = vecmath.take(a.kind, k) == SPHERE
+    center, radius = backend.take(a.center, k), backend.take(a.radius, k)
+    sphere = backend.take(a.kind, k) == SPHERE
     cos_max, sin2_max, _ = _cone(center, radius, p)
     cone = sphere & (sin2_max < jnp.square(1.0 - 2.0 ** -24))
     to_q = q - p
     d2 = vecmath.dot(to_q, to_q)
     cos_q = jnp.abs(vecmath.dot(n, to_q)) / jnp.sqrt(jnp.maximum(d2, 1e-30))
-    by_area = d2 / (vecmath.take(a.area, k) * jnp.maximum(cos_q, 1e-30))
+    by_area = d2 / (backend.take(a.area, k) * jnp.maximum(cos_q, 1e-30))
     return jnp.where(cone, 1.0 / (2.0 * jnp.pi * jnp.maximum(1.0 - cos_max, 1e-30)),
                      jnp.where(cos_q > 0, by_area, 0.0))

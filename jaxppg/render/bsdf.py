@@ -27,7 +27,8 @@ import numpy as np
 from jaxppg.render import conductors, fresnel, microfacet, principled, warp
 from jaxppg.render.plugin_values import real as _float, rgb as _rgb
 from jaxppg.render.texture import Texture
-from jaxppg.vecmath import dot, once, take
+from jaxppg.backend import once, take
+from jaxppg.vecmath import dot
 
 (DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC, PLASTIC, ROUGHPLASTIC,
  THINDIELECTRIC, PRINCIPLED) = range(9)
@@ -395,7 +396,7 @@ class BSDFSample(NamedTuple):
 
 def gather(mats, mid) -> Materials:
     """The materials of ``mid [N]`` as per-ray arrays (``[3, N]`` RGB rows), computed once
-    (`vecmath.once`): the ``*_at`` functions take them, so that a caller that evaluates and
+    (`backend.once`): the ``*_at`` functions take them, so that a caller that evaluates and
     samples at the same points gathers once."""
     def rows(mats, mid):
         mid = jnp.clip(mid, 0, mats.kind.shape[0] - 1)
@@ -454,7 +455,7 @@ def _if_all_diffuse(diffuse, general, g, *args):
     """``diffuse(g, *args)`` when every ray's material is diffuse (checked at run time), else
     ``general(g, *args)``; both give the same values on diffuse rays, the first skips the
     microfacet and Fresnel arithmetic that the branch-free general form evaluates for every ray.
-    Being a conditional, it also computes its result once (see `vecmath.once`)."""
+    Being a conditional, it also computes its result once (see `backend.once`)."""
     return jax.lax.cond(jnp.all(g.kind == DIFFUSE), diffuse, general, g, *args)
 
 
@@ -475,7 +476,7 @@ def _with_principled(fn, g, result, *args):
 def _if_plastic(fn, g, *args):
     """``fn(g, *args)`` when some ray's material is a plastic (checked at run time), else
     zeros of its shape: rays of other kinds do not read it, so a batch without plastics skips
-    its arithmetic. Being a conditional, it also computes its result once (`vecmath.once`)."""
+    its arithmetic. Being a conditional, it also computes its result once (`backend.once`)."""
     shapes = jax.eval_shape(fn, g, *args)
     zeros = lambda *_: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
     plastic = (g.kind == PLASTIC) | (g.kind == ROUGHPLASTIC)

@@ -24,7 +24,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend, vecmath
 
 SIN_EPSILON = 2.0 ** -24   # Mitsuba's dr::Epsilon<float>, the floor of sin θ in p(ω)
 
@@ -113,7 +113,7 @@ def _cell(env: EnvMap, u, v):
 
 def _corners(table, row_length, i, i1, j):
     """``table[..., r c]`` at the cell's corners (i, j), (i1, j), (i, j + 1), (i1, j + 1)."""
-    at = lambda col, row: vecmath.take(table, row * row_length + col)
+    at = lambda col, row: backend.take(table, row * row_length + col)
     return at(i, j), at(i1, j), at(i, j + 1), at(i1, j + 1)
 
 
@@ -139,8 +139,8 @@ def _uv(env: EnvMap, direction):
     """``(u, v, sin θ)`` of world directions ``[3, N]`` (not necessarily unit)."""
     d = _apply(env.to_local, direction)
     r = jnp.sqrt(d[0] * d[0] + d[2] * d[2])
-    u = vecmath.atan2(d[0], -d[2]) * (0.5 / jnp.pi)
-    theta = vecmath.atan2(r, d[1])
+    u = backend.atan2(d[0], -d[2]) * (0.5 / jnp.pi)
+    theta = backend.atan2(r, d[1])
     length = jnp.sqrt(r * r + d[1] * d[1])
     return u, theta / jnp.pi, r / jnp.where(length > 0, length, 1.0)
 
@@ -205,8 +205,8 @@ def sample(env: EnvMap, u):
     fx = _linear(c0, c1, ux)
     pdf_uv = c0 + (c1 - c0) * fx
     uu = (i + fx + 0.5) / width
-    cos_phi, sin_phi = vecmath.sincos_2pi(uu - jnp.floor(uu))
-    cos_theta, sin_theta = vecmath.sincos_2pi(0.5 * (j + fy) / (height - 1))
+    cos_phi, sin_phi = backend.sincos_2pi(uu - jnp.floor(uu))
+    cos_theta, sin_theta = backend.sincos_2pi(0.5 * (j + fy) / (height - 1))
     local = jnp.stack([sin_phi * sin_theta, cos_theta, -cos_phi * sin_theta])
     valid = pdf_uv > 0
     return (vecmath.normalize(_apply(env.to_world, local)),

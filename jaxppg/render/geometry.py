@@ -4,7 +4,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .. import accel, vecmath
+from .. import accel, backend, vecmath
 from . import analytic
 
 
@@ -27,9 +27,9 @@ def surface_at(tris, hit) -> Surface:
     prim = jnp.where(valid, hit.prim, 0)
     b1, b2 = hit.b1, hit.b2
     b0 = 1.0 - b1 - b2
-    p0, e1, e2 = (vecmath.take(a, prim) for a in (tris.p0, tris.e1, tris.e2))
+    p0, e1, e2 = (backend.take(a, prim) for a in (tris.p0, tris.e1, tris.e2))
     p = p0 + b1 * e1 + b2 * e2
-    ng = vecmath.take(tris.ng, prim)
+    ng = backend.take(tris.ng, prim)
     ns = jax.lax.cond(tris.flat, lambda *_: ng, _shading_normal, tris, prim, b0, b1, b2, ng)
     return Surface(p=p, ng=ng, ns=ns, prim=prim, valid=valid)
 
@@ -65,7 +65,7 @@ def surface(arrays, hit, o, d) -> Surface:
 
 
 def _shading_normal(tris, prim, b0, b1, b2, ng):
-    n0, n1, n2 = (vecmath.take(a, prim) for a in (tris.n0, tris.n1, tris.n2))
+    n0, n1, n2 = (backend.take(a, prim) for a in (tris.n0, tris.n1, tris.n2))
     ns = vecmath.normalize(b0 * n0 + b1 * n1 + b2 * n2)
     return jnp.where(vecmath.dot(ns, ns) > 0, ns, ng)
 

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend, vecmath
 from . import analytic, envmap, warp
 
 # up to this many emitter triangles (or delta lights) the selection compares against every
@@ -181,7 +181,7 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point, shapes=None) -> E
     n = p.shape[1]
     slot = _search(lights.cdf, u_select - lights.tri_start)
     # per lane from the emitter triangles' own rows (for a few emitters: selects, no gathers)
-    emitter = lambda table: vecmath.take(vecmath.take(table, lights.tri), slot)
+    emitter = lambda table: backend.take(backend.take(table, lights.tri), slot)
     # uniform point on the triangle: b1 = 1 - sqrt(u0), b2 = u1 sqrt(u0)
     su = jnp.sqrt(u_point[0])
     b1, b2 = 1.0 - su, u_point[1] * su
@@ -199,7 +199,7 @@ def sample_emitter(lights: Lights, tris, p, u_select, u_point, shapes=None) -> E
                            radiance=jnp.where(emits, emitter(tris.radiance), 0.0),
                            pdf=jnp.where(emits, pdf_tri, 0.0), delta=no_delta)
     if shapes is not None:
-        prim = vecmath.take(lights.tri, slot)
+        prim = backend.take(lights.tri, slot)
         sample = jax.lax.cond(jnp.any(prim >= shapes.first), _sample_shapes, lambda *a: a[-1],
                               lights, shapes, tris, prim, p, u_point, sample)
     if lights.delta.pmf.shape[0]:
@@ -223,7 +223,7 @@ def _shape_pmf(lights, shapes, prim):
     """Selection probability of the analytic shapes ``prim`` (0 for other primitives)."""
     k = jnp.clip(prim - shapes.first, 0, shapes.kind.shape[0] - 1)
     return jnp.where(prim >= shapes.first,
-                     vecmath.take(lights.pmf_per_area, prim) * vecmath.take(shapes.area, k), 0.0)
+                     backend.take(lights.pmf_per_area, prim) * backend.take(shapes.area, k), 0.0)
 
 
 def _sample_shapes(lights, shapes, tris, prim, p, u_point, sample):
@@ -236,7 +236,7 @@ def _sample_shapes(lights, shapes, tris, prim, p, u_point, sample):
     pmf = _shape_pmf(lights, shapes, prim)
     emits = (-vecmath.dot(n, d) > 0) & (dist > 0) & (pmf * pdf > 0)
     shape = EmitterSample(direction=d, distance=dist, point=q,
-                          radiance=jnp.where(emits, vecmath.take(tris.radiance, prim), 0.0),
+                          radiance=jnp.where(emits, backend.take(tris.radiance, prim), 0.0),
                           pdf=jnp.where(emits, pmf * pdf, 0.0), delta=sample.delta)
     return _merge(prim >= shapes.first, shape, sample)
 
@@ -248,7 +248,7 @@ def _merge(chosen, a: EmitterSample, b: EmitterSample) -> EmitterSample:
 
 def _sample_delta(delta: DeltaLights, p, u_select) -> EmitterSample:
     """The delta light whose cdf interval holds ``u_select``, as seen from ``p [3, N]``."""
-    light = lambda table: vecmath.take(table, _search(delta.cdf, u_select))
+    light = lambda table: backend.take(table, _search(delta.cdf, u_select))
     to_light = light(delta.position) - p
     dist = jnp.sqrt(vecmath.dot(to_light, to_light))
     d_point = to_light / jnp.where(dist > 0, dist, 1.0)
@@ -288,9 +288,9 @@ def _emitter_normal(tris, emitter, b1, b2):
 def _at_emitters(lights: Lights, table, prim):
     """``table[..., prim]`` for a per-triangle table that is 0 off the emitter triangles: for a
     few emitters by comparing ``prim`` with each (selects, no gather), else gathered."""
-    if lights.tri.shape[0] > vecmath.SELECT_MAX:
-        return vecmath.take(table, prim)
-    rows = vecmath.take(table, lights.tri)
+    if lights.tri.shape[0] > backend.SELECT_MAX:
+        return backend.take(table, prim)
+    rows = backend.take(table, lights.tri)
     value = jnp.zeros(table.shape[:-1] + prim.shape, table.dtype)
     for i in range(lights.tri.shape[0]):
         value = jnp.where(prim == lights.tri[i], rows[..., i:i + 1], value)

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend, vecmath
 
 VACUUM = -1
 
@@ -62,7 +62,7 @@ def camera_media(media: Media, n):
 def transmittance(media: Media, medium, distance):
     """``[3, N]`` exp(−σ_t · distance) of a segment of ``distance [N]`` (may be inf) in
     ``medium [N]``: 1 in vacuum and in channels where σ_t = 0 (also at infinite distance)."""
-    sigma = vecmath.take(media.sigma_t, jnp.maximum(medium, 0))
+    sigma = backend.take(media.sigma_t, jnp.maximum(medium, 0))
     absorbs = (medium >= 0) & (sigma > 0)
     return jnp.where(absorbs, jnp.exp(-jnp.where(absorbs, sigma, 0.0) * distance), 1.0)
 
@@ -71,7 +71,7 @@ def after_surface(media: Media, prim, ng, direction, medium):
     """``[N]`` int32: the medium of a ray leaving primitive ``prim`` (geometric normal ``ng``)
     along ``direction``, from ``medium`` (Mitsuba's ``target_medium`` where the shape has a
     medium of either side)."""
-    interior, exterior = vecmath.take(media.interior, prim), vecmath.take(media.exterior, prim)
+    interior, exterior = backend.take(media.interior, prim), backend.take(media.exterior, prim)
     transition = (interior != VACUUM) | (exterior != VACUUM)
     target = jnp.where(vecmath.dot(direction, ng) > 0, exterior, interior)
     return jnp.where(transition, target, medium)

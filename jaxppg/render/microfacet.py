@@ -19,7 +19,8 @@ import numpy as np
 from jax.scipy.special import erf, erfinv
 
 from jaxppg.render import fresnel
-from jaxppg.vecmath import dot, sincos_2pi
+from jaxppg.backend import sincos_2pi
+from jaxppg.vecmath import dot
 
 INV_SQRT_PI = 0.5641895835477563
 

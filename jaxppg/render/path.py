@@ -29,7 +29,7 @@ from typing import NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from .. import vecmath
+from .. import backend, vecmath
 from . import bsdf, lights, media as media_ops, texture
 from . import vertices as records
 from .sampler import BsdfSampler
@@ -149,13 +149,13 @@ def _arrive(scene, settings: PathSettings, sampler, state: _State):
     d = state.direction
     hit = closest_hit(scene, state.origin, d, jnp.where(state.alive, jnp.inf, 0.0))
     rays = state.tally.rays + jnp.sum(state.alive, dtype=jnp.int32)
-    s = vecmath.once(surface, scene, hit, state.origin, d)
+    s = backend.once(surface, scene, hit, state.origin, d)
     beta = state.throughput
     if scene.media is not None:
-        beta = beta * vecmath.once(media_ops.transmittance, scene.media, state.medium, hit.t)
+        beta = beta * backend.once(media_ops.transmittance, scene.media, state.medium, hit.t)
     depth_ok = True if settings.max_depth < 0 else state.depth + 1 < settings.max_depth
     active = state.alive & s.valid & depth_ok
-    frame, wi, mid = vecmath.once(_local_frame, scene.tris, s, d)
+    frame, wi, mid = backend.once(_local_frame, scene.tris, s, d)
     g = bsdf.gather(scene.materials, mid)
     if scene.textures is not None:
         uv = texture.uv_at(scene.tris.uv, s.prim, hit.b1, hit.b2)
@@ -169,16 +169,16 @@ def _emission_found(scene, settings: PathSettings, state: _State, v: _Vertex, ne
     n = state.alive.shape[0]
     d = state.direction
     show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
-    emitted = vecmath.once(_emission, scene.lights, scene.tris, v.s, d)
+    emitted = backend.once(_emission, scene.lights, scene.tris, v.s, d)
     mis_weighted = jnp.zeros((n,), bool)
     w_emit = 1.0
     if settings.nee:
         light_pdf = jnp.where(v.s.valid, lights.hit_emitter_pdf(scene.lights, v.s, d, v.hit.t, scene.analytic),
                               lights.env_emitter_pdf(scene.lights, d))
         mis_weighted = ~state.prev_delta & nee_on
-        # the per-lane weights in kernels of their own (vecmath.once): fused into the
+        # the per-lane weights in kernels of their own (backend.once): fused into the
         # colour sums below, XLA would compute them once per channel
-        w_emit = vecmath.once(_emission_weight, mis_weighted, state.prev_pdf, light_pdf)
+        w_emit = backend.once(_emission_weight, mis_weighted, state.prev_pdf, light_pdf)
     return shared(_found, state.alive & show, v.beta, w_emit, emitted), mis_weighted
 
 
@@ -186,8 +186,8 @@ def _next_event(scene, sampler, state: _State, v: _Vertex, nee_on, u, shared):
     """One light sample's contribution (its MIS weight against the sampler's density, its
     shadow ray) and the shadow rays traced, for uniforms ``u [3, N]``."""
     s, floor = v.s, offset_floor(scene.accel.scene_scale)
-    em = vecmath.once(lights.sample_emitter, scene.lights, scene.tris, s.p, u[0], u[1:3], scene.analytic)
-    wo = vecmath.once(vecmath.to_local, em.direction, *v.frame)
+    em = backend.once(lights.sample_emitter, scene.lights, scene.tris, s.p, u[0], u[1:3], scene.analytic)
+    wo = backend.once(vecmath.to_local, em.direction, *v.frame)
     f, p_dir = bsdf.eval_pdf_at(v.g, v.wi, wo)
     p_dir = sampler.pdf(v.g, v.leaf, v.frame, p_dir, em.direction)
     usable = v.active & nee_on & (em.pdf > 0) & (vecmath.max3(f) > 0)
@@ -197,9 +197,9 @@ def _next_event(scene, sampler, state: _State, v: _Vertex, nee_on, u, shared):
     beta_light = v.beta
     if scene.media is not None:    # the shadow segment runs in the medium on the light's side
         towards = media_ops.after_surface(scene.media, s.prim, s.ng, em.direction, state.medium)
-        beta_light = v.beta * vecmath.once(media_ops.transmittance, scene.media, towards, em.distance)
+        beta_light = v.beta * backend.once(media_ops.transmittance, scene.media, towards, em.distance)
     direct = shared(_direct, visible, beta_light, f, em.radiance,
-                    vecmath.once(_light_weight, em.pdf, p_dir, em.delta))
+                    backend.once(_light_weight, em.pdf, p_dir, em.delta))
     return direct, rays
 
 
@@ -231,14 +231,14 @@ def _bounce(scene, settings: PathSettings, sampler, key, state: _State):
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
     path = index.astype(jnp.int32)
     ids = index if state.ids is None else (state.ids if state.index is None else state.ids[path])
-    u = vecmath.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
+    u = backend.once(partial(_uniforms, dims=10), jax.random.bits(key, dtype=jnp.uint32),
                      state.depth, ids)
     keep = settings.record_vertices > 0
     nee_on = settings.nee & sampler.nee_on
     v, rays = _arrive(scene, settings, sampler, state)
     # with vertex records, what a bounce finds feeds both the radiance and the records'
     # credit: computed once (else XLA recomputes it inside the credit's scatter operand)
-    shared = vecmath.once if keep else (lambda fn, *a: fn(*a))
+    shared = backend.once if keep else (lambda fn, *a: fn(*a))
     found, mis_weighted = _emission_found(scene, settings, state, v, nee_on, shared)
     radiance = state.radiance + found
     direct = jnp.zeros_like(found)
@@ -246,7 +246,7 @@ def _bounce(scene, settings: PathSettings, sampler, key, state: _State):
         direct, shadow_rays = _next_event(scene, sampler, state, v, nee_on, u[0:3], shared)
         radiance, rays = radiance + direct, rays + shadow_rays
 
-    vs = vecmath.once(sampler.sample, v.g, v.leaf, v.frame, v.wi, u[3:9])
+    vs = backend.once(sampler.sample, v.g, v.leaf, v.frame, v.wi, u[3:9])
     throughput = v.beta * vs.weight
     tally = _count_selection(state.tally._replace(rays=rays), sampler, v, vs)
     bounce = None
@@ -282,7 +282,7 @@ def _plain_bounce(scene, settings, sampler, key, state: _State) -> _State:
 def _compact(state: _State) -> _State:
     """The same paths, live ones first (a stable partition of the lanes by ``alive``)."""
     perm = vecmath.live_first(state.alive)
-    return state._replace(**{f: vecmath.take(getattr(state, f), perm) for f in _lane_fields(state)})
+    return state._replace(**{f: backend.take(getattr(state, f), perm) for f in _lane_fields(state)})
 
 
 _LANE_FIELDS = ("origin", "direction", "throughput", "radiance", "alive", "prev_pdf",

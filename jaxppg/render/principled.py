@@ -41,7 +41,8 @@ import numpy as np
 
 from jaxppg.render import fresnel, microfacet, warp
 from jaxppg.render.plugin_values import real, rgb
-from jaxppg.vecmath import dot, once, sincos_2pi
+from jaxppg.backend import once, sincos_2pi
+from jaxppg.vecmath import dot
 
 PLUGIN = "principled"
 

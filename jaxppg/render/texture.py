@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import vecmath
+from .. import backend
 
 BITMAP, CHECKERBOARD = 0, 1
 WRAP_MODES = ("repeat", "mirror", "clamp")
@@ -126,14 +126,14 @@ def _lookups(t: Textures, tid, uv):
     """``(first, colors [6, N], bitmap [3, N], checker)``: where a checkerboard's ``color0``
     is seen (as `evaluate` selects), both colours, the bilinear or nearest bitmap lookup, and
     which textures are checkerboards."""
-    a = vecmath.take(t.to_uv, tid)
+    a = backend.take(t.to_uv, tid)
     u = a[0] * uv[0] + a[1] * uv[1] + a[2]
     v = a[3] * uv[0] + a[4] * uv[1] + a[5]
     above_u, above_v = (u - jnp.floor(u)) > 0.5, (v - jnp.floor(v)) > 0.5
-    colors = vecmath.take(t.colors, tid)
+    colors = backend.take(t.colors, tid)
 
-    width, height = vecmath.take(t.size, tid)
-    nearest, wrap, offset = (vecmath.take(a, tid) for a in (t.nearest, t.wrap, t.offset))
+    width, height = backend.take(t.size, tid)
+    nearest, wrap, offset = (backend.take(a, tid) for a in (t.nearest, t.wrap, t.offset))
     shift = jnp.where(nearest, 0.0, 0.5)
     x, y = u * width - shift, v * height - shift
     x0, y0 = jnp.floor(x), jnp.floor(y)
@@ -142,16 +142,16 @@ def _lookups(t: Textures, tid, uv):
 
     def texel(di, dj):
         i, j = _wrap(i0 + di, width, wrap), _wrap(j0 + dj, height, wrap)
-        return vecmath.take(t.texels, offset + j * width + i)
+        return backend.take(t.texels, offset + j * width + i)
     bitmap = ((1 - fx) * (1 - fy) * texel(0, 0) + fx * (1 - fy) * texel(1, 0)
               + (1 - fx) * fy * texel(0, 1) + fx * fy * texel(1, 1))
-    return above_u == above_v, colors, bitmap, vecmath.take(t.kind, tid) == CHECKERBOARD
+    return above_u == above_v, colors, bitmap, backend.take(t.kind, tid) == CHECKERBOARD
 
 
 def uv_at(uvs, prim, b1, b2):
     """``[2, N]``: the uv at barycentrics ``(b1, b2)`` of triangles ``prim``, ``uvs`` the
     ``[6, T]`` corner uvs (u0 v0 u1 v1 u2 v2) of every triangle."""
-    c = vecmath.take(uvs, prim)
+    c = backend.take(uvs, prim)
     b0 = 1.0 - b1 - b2
     return jnp.stack([b0 * c[0] + b1 * c[2] + b2 * c[4], b0 * c[1] + b1 * c[3] + b2 * c[5]])
 
@@ -161,7 +161,7 @@ def apply(t: Textures, g, uv, tint):
     lookup at ``uv``; ``tint(g, rho)`` turns a plastic's diffuse reflectance ρ_d into the
     ``diffuse`` row it holds (`bsdf.plastic_tint`); scalar rows are clamped to
     `SCALAR_RANGE`. A row that no lane textures is not looked up (checked at run time)."""
-    slots = vecmath.take(t.slots, g.index)
+    slots = backend.take(t.slots, g.index)
     rows = {}
     for k, name in enumerate(SLOTS):
         if getattr(g, name) is None:       # no mask in the scene: no opacity row

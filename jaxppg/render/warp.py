@@ -6,7 +6,7 @@ the triangle warp).
 """
 import jax.numpy as jnp
 
-from ..vecmath import sincos_2pi
+from ..backend import sincos_2pi
 
 INV_PI = 1.0 / jnp.pi
 
