@@ -26,6 +26,7 @@ import jax
 
 from . import api, distributed, io
 from .render import interrupt
+from .render.driver import NEE_MODES
 from .guiding import parameters
 from .errors import JaxppgError
 
@@ -75,7 +76,7 @@ def _parser():
     r.add_argument("--integrator", choices=api.INTEGRATORS,
                    help="path or ppg (default: the scene's integrator, path unless it is guided_path)")
     r.add_argument("--preset", choices=("paper", "improved"), help="guided integrator preset")
-    r.add_argument("--nee", choices=("never", "always", "kickstart"),
+    r.add_argument("--nee", choices=NEE_MODES,
                    help="next-event estimation (default: always for path, never for ppg; "
                         "kickstart is ppg only)")
     r.add_argument("--seed", type=_seed, default=0)

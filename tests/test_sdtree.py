@@ -13,6 +13,20 @@ from jaxppg.guiding import directions, inspect, refine, sdtree
 from jaxppg.guiding.sdtree import DTreePool, SDTreeConfig
 
 
+def square_pdf(pool, root, uv):
+    """Density on the unit square of the (built) D-trees at ``root [N]`` at ``uv [2, N]``."""
+    return sdtree._square_density(pool, sdtree.leaf_quadrant(pool, root, uv), sdtree._root_norm(pool, root))
+
+
+def square_sample(pool, root, u):
+    """A point drawn from the (built) D-trees at ``root`` with the lane seeds of ``u [2, N]``:
+    ``(uv [2, N], p_square [N])``."""
+    seed = sdtree.lane_seed(u)
+    slot = sdtree.descend(pool, root, jnp.zeros(u.shape, jnp.uint32), seed=seed,
+                          drawing=jnp.ones(root.shape, bool), thresholds=sdtree._quadrant_splits(pool))
+    return sdtree._place(pool, slot, seed), sdtree._square_density(pool, slot, sdtree._root_norm(pool, root))
+
+
 # ---------------------------------------------------------------- host-side random D-trees
 def random_dtree(rng, max_depth=20, p_split=0.3, chain=True):
     """Random quadtree as host lists: ``child [n, 4]``, leaf energies in ``sums [n, 4]``.
@@ -209,7 +223,7 @@ def test_square_sampler_follows_pdf_chi_square_over_leaf_cells(seed):
     tree = install(one_leaf_tree(), [(c, s, d)])
     n = 200_000
     u = jax.random.uniform(jax.random.PRNGKey(seed), (2, n))
-    uv, _ = sdtree.square_sample(tree.sampling, jnp.zeros(n, jnp.int32), u)
+    uv, _ = square_sample(tree.sampling, jnp.zeros(n, jnp.int32), u)
     counts = np.bincount(host_cell(c, np.asarray(uv)), minlength=4 * len(c)).astype(np.float64)
     assert _chi2_pvalue(counts, _cell_expectation(c, s, n)) > 1e-3
 
@@ -221,7 +235,7 @@ def test_square_sampler_chi_square_detects_a_wrong_sampler():
     s2[0] = s2[0][[1, 0, 3, 2]]
     tree = install(one_leaf_tree(), [(c, s2, d)])
     n = 200_000
-    uv, _ = sdtree.square_sample(tree.sampling, jnp.zeros(n, jnp.int32),
+    uv, _ = square_sample(tree.sampling, jnp.zeros(n, jnp.int32),
                                  jax.random.uniform(jax.random.PRNGKey(3), (2, n)))
     counts = np.bincount(host_cell(c, np.asarray(uv)), minlength=4 * len(c)).astype(np.float64)
     assert _chi2_pvalue(counts, _cell_expectation(c, s, n)) < 1e-6
@@ -261,8 +275,8 @@ def test_pdf_of_sample_equals_returned_pdf(seed):
     p = np.asarray(p)
     # in the square the two agree everywhere
     u = jax.random.uniform(jax.random.PRNGKey(seed), (2, n))
-    uv, p_sq = sdtree.square_sample(tree.sampling, leaf, u)
-    np.testing.assert_allclose(sdtree.square_pdf(tree.sampling, leaf, uv), p_sq, rtol=1e-5)
+    uv, p_sq = square_sample(tree.sampling, leaf, u)
+    np.testing.assert_allclose(square_pdf(tree.sampling, leaf, uv), p_sq, rtol=1e-5)
     np.testing.assert_allclose(p, np.asarray(p_sq) / (4 * np.pi), rtol=1e-6)
     # through the float32 map (u, v) -> ω -> (u, v) a direction within ~1e-7 of a cell border
     # may land in the neighbouring cell (and the map's last bit may differ between compiled

@@ -52,7 +52,7 @@ from ..render import film as film_ops
 from ..render import interrupt, memory
 from ..render import tiles as tile_ops
 from ..render.camera import generate_rays
-from ..render.driver import MAX_PATHS_PER_LAUNCH, path_settings, run_stats, sample_budget
+from ..render.driver import MAX_PATHS_PER_LAUNCH, NEE_MODES, path_settings, run_stats, sample_budget
 from ..render.path import PathSettings, trace
 from ..render.progress import Progress
 from . import alpha, combine, refine, schedule, sdtree, splat
@@ -145,61 +145,79 @@ def _trace_guided(arrays, settings: PathSettings, params: GuidingParameters, wid
     return trace(arrays, settings, k_trace, origin, direction, guide, live, lanes.ids)
 
 
-def _passes(arrays, settings: PathSettings, params: GuidingParameters, width, height, passes, tiles,
-            tree, tables, film, root, first_pass, count, tile, built, nee_on, record_weight, train=_train,
-            pieces=1, piece=0):
-    """The first ``count`` (≤ ``passes``, traced) passes of a batch on tile ``tile`` of
-    ``tiles`` (or on its piece ``piece`` of ``pieces``: `tiles.launch_lanes`), sppPerPass
-    paths per pixel each, traced with the guide as one compacted wavefront, with the key
-    `tiles.launch_key`(root, first_pass, tile) (first_pass: the number of passes done
-    before). ``tables``: the tree's `sdtree.sampling_tables` (the sampling trees change only
+class PassConfig(NamedTuple):
+    """Static (hashable): what shapes a compiled call of guided passes."""
+    settings: PathSettings
+    params: GuidingParameters
+    width: int
+    height: int
+    passes: int                 # passes a call traces at most
+    tiles: tile_ops.Tiles
+    pieces: int = 1             # a mesh's devices trace pieces of each pass (`tiles.launch_lanes`)
+
+
+class PassBatch(NamedTuple):
+    """The traced inputs of a call: passes ``first_pass`` … ``first_pass + count − 1`` on
+    tile ``tile``, and what they share (`_passes`)."""
+    first_pass: jnp.ndarray     # int32: passes done before (on a mesh [N], one per device)
+    count: jnp.ndarray          # int32 ≤ ``PassConfig.passes`` (on a mesh [N])
+    tile: jnp.ndarray           # int32
+    built: jnp.ndarray          # bool: the sampling trees hold a learned distribution
+    nee_on: jnp.ndarray         # bool: next-event estimation (kickstart switches it)
+    record_weight: jnp.ndarray  # float32: the records' statistical weight
+
+
+def _passes(config: PassConfig, arrays, tree, tables, film, root, batch: PassBatch, train=_train, piece=0):
+    """The first ``count`` passes of a batch on tile ``tile`` (or on its piece ``piece`` of
+    ``pieces``: `tiles.launch_lanes`), sppPerPass paths per pixel each, traced with the
+    guide as one compacted wavefront, with the key `tiles.launch_key`(root, first_pass,
+    tile). ``tables``: the tree's `sdtree.sampling_tables` (the sampling trees change only
     in refine and build, so an iteration computes them once for all its calls). In a
     learning iteration (``settings.record_vertices > 0``) their vertex records train the
     tree (``train``: `_train`, or on a mesh `_train_on_devices`; the pieces of a batch splat
     with keys of their own). Returns the tree, the film, the batch's `Tally` and the number
     of records rejected."""
-    m = params.spp_per_pass
-    k_trace, k_splat = jax.random.split(tile_ops.launch_key(tiles, root, first_pass, tile))
+    params, m, pieces = config.params, config.params.spp_per_pass, config.pieces
+    k_trace, k_splat = jax.random.split(tile_ops.launch_key(config.tiles, root, batch.first_pass, batch.tile))
     if pieces > 1:
         k_splat = jax.random.fold_in(k_splat, piece)
-    lanes = tile_ops.launch_lanes(tiles, tile, passes * m, pieces, piece)
-    radiance, tally, rec = _trace_guided(arrays, settings, params, width, height, passes * m, tree,
-                                         k_trace, built, nee_on, live=count * m * lanes.block,
-                                         tables=tables, lanes=lanes)
+    lanes = tile_ops.launch_lanes(config.tiles, batch.tile, config.passes * m, pieces, piece)
+    radiance, tally, rec = _trace_guided(arrays, config.settings, params, config.width, config.height,
+                                         config.passes * m, tree, k_trace, batch.built, batch.nee_on,
+                                         live=batch.count * m * lanes.block, tables=tables, lanes=lanes)
     rejected = jnp.int32(0)
     if rec is not None:
-        tree, rejected = train(tree, training_data(rec, record_weight), k_splat, built, params)
-    film = film_ops.accumulate(film, radiance, count * m, first_pixel=lanes.first_pixel, block=lanes.block)
+        tree, rejected = train(tree, training_data(rec, batch.record_weight), k_splat, batch.built, params)
+    film = film_ops.accumulate(film, radiance, batch.count * m, first_pixel=lanes.first_pixel, block=lanes.block)
     return tree, film, tally, rejected
 
 
 # ``tree`` is donated (its buffers become the returned tree's: without that, XLA copies
 # every array of it, ~50 MB at the default capacities, on every call)
-render_passes = jax.jit(_passes, static_argnums=(1, 2, 3, 4, 5, 6), donate_argnames=("tree",))
+render_passes = jax.jit(_passes, static_argnums=(0,), donate_argnames=("tree",))
 
 
-def _device_passes(arrays, tree, tables, films, root_data, first_pass, count, tile, built, nee_on,
-                   record_weight, reduction, pieces, **static):
+def _device_passes(config: PassConfig, reduction, arrays, tree, tables, films, root_data, batch: PassBatch):
     """`_passes` on each device of a mesh, into its own film: device d traces ``count[d]``
     passes from ``first_pass[d]`` (``pieces`` 1), or piece d of them (``pieces`` = the
     devices); the records of all devices train the replicated tree together
     (`_train_on_devices` with ``reduction``); the tallies are summed."""
-    piece = jax.lax.axis_index(mesh_ops.AXIS) if pieces > 1 else 0
-    tree, film, tally, rejected = _passes(
-        arrays, static["settings"], static["params"], static["width"], static["height"],
-        static["passes"], static["tiles"], tree, tables, mesh_ops.local(films),
-        jax.random.wrap_key_data(root_data), first_pass[0], count[0], tile, built, nee_on,
-        record_weight, train=partial(_train_on_devices, reduction=reduction), pieces=pieces, piece=piece)
+    piece = jax.lax.axis_index(mesh_ops.AXIS) if config.pieces > 1 else 0
+    own = batch._replace(first_pass=batch.first_pass[0], count=batch.count[0])
+    tree, film, tally, rejected = _passes(config, arrays, tree, tables, mesh_ops.local(films),
+                                          jax.random.wrap_key_data(root_data), own,
+                                          train=partial(_train_on_devices, reduction=reduction), piece=piece)
     tally = jax.tree.map(lambda a: jax.lax.psum(a, mesh_ops.AXIS), tally)
     return tree, mesh_ops.stacked(film), tally, rejected
 
 
-def _devices_passes_jit(mesh, reduction, pieces, settings, params, width, height, passes, tiles):
+def _devices_passes_jit(mesh, reduction, config: PassConfig):
     """`_device_passes` on ``mesh``, jitted (tree and films donated)."""
     shared, split = mesh_ops.SHARED, mesh_ops.SPLIT
-    fn = partial(_device_passes, reduction=reduction, pieces=pieces, settings=settings, params=params,
-                 width=width, height=height, passes=passes, tiles=tiles)
-    return jax.jit(mesh_ops.on_mesh(mesh, fn, (shared, shared, shared, split, shared, split, split) + (shared,) * 4,
+    batch = PassBatch(first_pass=split, count=split, tile=shared, built=shared, nee_on=shared,
+                      record_weight=shared)
+    return jax.jit(mesh_ops.on_mesh(mesh, partial(_device_passes, config, reduction),
+                                    (shared, shared, shared, split, shared, batch),
                                     (shared, split, shared, shared)), donate_argnums=(1, 3))
 
 
@@ -324,35 +342,38 @@ class _Compiled:
         self._timed(lambda: jax.block_until_ready(refine.build(refine.refine(
             self.example[0], 0, params.spp_per_pass, params.s_tree_threshold, params.d_tree_threshold)[0])))
 
-    def passes(self, learning: bool):
-        """`render_passes` of a learning (vertex records kept) or the final iteration (on a
-        mesh: `_device_passes`)."""
+    def config(self, learning: bool) -> PassConfig:
+        """The `PassConfig` of a learning (vertex records kept) or the final iteration."""
         settings = self.settings if learning else self.settings._replace(record_vertices=0)
-        scene, (tree, film) = self.scene, self.example
-        static = (settings, self.params, scene.width, scene.height, self.size[learning] * self.pieces,
-                  self.tiles[learning])
+        return PassConfig(settings, self.params, self.scene.width, self.scene.height,
+                          self.size[learning] * self.pieces, self.tiles[learning], self.pieces)
+
+    def passes(self, learning: bool):
+        """`render_passes` of a learning or the final iteration (on a mesh: `_device_passes`)."""
+        tree, film = self.example
         tables = mesh_ops.shapes_like(jax.eval_shape(sdtree.sampling_tables, tree), tree)
-        flags = (np.bool_(False), np.bool_(False), np.float32(1.0))
+        config, batch = self.config(learning), self._batch(0, 1, 0, False, False, 1.0)
         if self.mesh is None:
             return self._ahead(("passes", learning), lambda: render_passes.lower(
-                scene.arrays, *static, tree, tables, film, self.root,
-                np.int32(0), np.int32(1), np.int32(0), *flags))
-        first, count = (mesh_ops.split_array(self.mesh, a) for a in split_passes(1, self.mesh.size, self.pieces))
-        return self._ahead(("passes", learning), lambda: _devices_passes_jit(
-            self.mesh, self.reduction, self.pieces, *static).lower(
-                self.arrays, tree, tables, self.empty_film(), self.root, first, count, np.int32(0), *flags))
+                config, self.arrays, tree, tables, film, self.root, batch))
+        return self._ahead(("passes", learning), lambda: _devices_passes_jit(self.mesh, self.reduction, config).lower(
+            self.arrays, tree, tables, self.empty_film(), self.root, batch))
+
+    def _batch(self, done_passes, step, tile, built, nee_on, record_weight) -> PassBatch:
+        """The `PassBatch` of ``step`` passes from ``done_passes`` on, on tile ``tile`` (on a
+        mesh split over its devices: `split_passes`)."""
+        first, count = np.int32(done_passes), np.int32(step)
+        if self.mesh is not None:
+            first, count = split_passes(step, self.mesh.size, self.pieces)
+            first, count = (mesh_ops.split_array(self.mesh, a) for a in (first + done_passes, count))
+        return PassBatch(first_pass=first, count=count, tile=np.int32(tile), built=np.bool_(built),
+                         nee_on=np.bool_(nee_on), record_weight=np.float32(record_weight))
 
     def run_passes(self, learning, tree, tables, film, done_passes, step, tile, built, nee_on, record_weight):
         """``step`` passes from ``done_passes`` on, on tile ``tile``: on one device, or
         split over the mesh's devices (`split_passes`): ``(tree, film, tally, rejected)``."""
-        flags = (built, np.bool_(nee_on), np.float32(record_weight))
-        if self.mesh is None:
-            return self.passes(learning)(self.arrays, tree, tables, film, self.root, np.int32(done_passes),
-                                         np.int32(step), np.int32(tile), *flags)
-        first, count = split_passes(step, self.mesh.size, self.pieces)
-        first, count = (mesh_ops.split_array(self.mesh, a) for a in (first + done_passes, count))
-        return self.passes(learning)(self.arrays, tree, tables, film, self.root, first, count,
-                                     np.int32(tile), *flags)
+        return self.passes(learning)(self.arrays, tree, tables, film, self.root,
+                                     self._batch(done_passes, step, tile, built, nee_on, record_weight))
 
     def merged(self):
         """The devices' films merged (`jaxppg.render.devices.merge_films`)."""
@@ -440,8 +461,8 @@ class GuidingState:
 def _start(scene, params: GuidingParameters, spp, seconds, nee, seed, progress, tree_config, stop,
            devices, reduction):
     """Check the options, plan and compile the render: ``(run, state)``."""
-    if nee not in ("never", "always", "kickstart"):
-        raise JaxppgError(f"nee {nee!r}: choose never, always or kickstart")
+    if nee not in NEE_MODES:
+        raise JaxppgError(f"nee {nee!r}: choose one of {', '.join(NEE_MODES)}")
     stop = stop if stop is not None else interrupt.Stop()
     base = path_settings(scene, "never" if nee == "never" else "always")
     settings = base._replace(record_vertices=recorded_vertices(base, params))

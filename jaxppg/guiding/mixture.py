@@ -61,6 +61,11 @@ def make_guide(tree, alpha, built, nee_on, tables=None) -> Guide:
                  alpha=alpha, built=built, nee_on=nee_on)
 
 
+def p_final(a, p_bsdf, p_guide):
+    """The mixture's density α p_bsdf + (1 − α) p_guide."""
+    return a * p_bsdf + (1 - a) * p_guide
+
+
 def guided_here(guide: Guide, g):
     """``bool [N]``: the vertex samples the mixture (smooth BSDF and a built tree); ``g``
     its `bsdf.gather`-ed materials."""
@@ -71,7 +76,7 @@ def mis_pdf(guide: Guide, g, leaf, p_bsdf, wo_world):
     """p_final of given world directions (for weighting NEE samples), their BSDF density
     ``p_bsdf`` given."""
     a = guide.alpha[leaf]
-    mixed = a * p_bsdf + (1 - a) * sdtree.pdf(guide.tree, leaf, wo_world, guide.tables)
+    mixed = p_final(a, p_bsdf, sdtree.pdf(guide.tree, leaf, wo_world, guide.tables))
     return jnp.where(guided_here(guide, g), mixed, p_bsdf)
 
 
@@ -86,19 +91,19 @@ def sample(guide: Guide, g, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -
                                               vecmath.to_world(bs.wo, *frame), use_guide, guide.tables)
     wo_local = jnp.where(use_guide, vecmath.to_local(direction, *frame), bs.wo)
     f_cos, p_bsdf = bsdf.eval_pdf_at(g, wi, wo_local)
-    p_final = a * p_bsdf + (1 - a) * p_guide
+    p_mix = p_final(a, p_bsdf, p_guide)
     # a draw the BSDF sampler rejected (e.g. a rough dielectric's reflection off a microfacet
     # that leaves below the surface) is a failed sample of weight 0: p_bsdf counts only the
     # draws that succeed, so weighting the direction by f·cos / p_final would count it twice
-    ok = (p_final > 0) & (use_guide | (bs.pdf > 0))
-    weight = jnp.where(ok, f_cos / jnp.where(ok, p_final, 1.0), 0.0)
+    ok = (p_mix > 0) & (use_guide | (bs.pdf > 0))
+    weight = jnp.where(ok, f_cos / jnp.where(ok, p_mix, 1.0), 0.0)
     delta = bs.delta & ~use_guide
     mixed = guided & ~delta            # a mixture sample; else the BSDF's alone
     scale = jnp.where(guided, a, 1.0)  # a guided vertex chose the BSDF with probability α
     return VertexSample(
         direction=direction,
         weight=jnp.where(mixed, weight, bs.weight / jnp.where(scale > 0, scale, 1.0)),
-        pdf=jnp.where(mixed, p_final, scale * bs.pdf),
+        pdf=jnp.where(mixed, p_mix, scale * bs.pdf),
         delta=delta,
         f_cos=jnp.where(mixed, f_cos, bs.weight * bs.pdf),
         p_bsdf=jnp.where(mixed, p_bsdf, bs.pdf),

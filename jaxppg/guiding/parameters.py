@@ -19,12 +19,15 @@ Values come, in increasing priority, from the preset (`paper` or `improved`, def
 from dataclasses import dataclass, fields, replace
 
 from ..errors import JaxppgError
+from .alpha import LOSSES
+from .combine import COMBINATIONS
+from .splat import FILTERS
 
 CHOICES = {
-    "sample_combination": ("discard", "automatic", "inversevar"),
-    "spatial_filter": ("nearest", "stochastic", "box"),
-    "directional_filter": ("nearest", "stochastic", "box"),
-    "bsdf_sampling_fraction_loss": ("none", "kl", "var"),
+    "sample_combination": COMBINATIONS,
+    "spatial_filter": FILTERS,
+    "directional_filter": FILTERS,
+    "bsdf_sampling_fraction_loss": LOSSES,
 }
 REFERENCE_NAMES = {
     "sampleCombination": "sample_combination", "spatialFilter": "spatial_filter",

@@ -26,7 +26,7 @@ Densities. With s_i the quadrant sums of a node, the density on the unit square 
 p(u, v) = prod over the levels of 4 s_i / (s_0 + s_1 + s_2 + s_3) (0 where s_i = 0), and per
 steradian p / 4π (:mod:`~jaxppg.guiding.directions`). In a built tree an inner quadrant's sum
 is its child's total, so the product telescopes to 4^d s / Σ s_root for the leaf quadrant
-(depth d, sum s) holding (u, v), which :func:`square_pdf` evaluates. A leaf whose sampling tree has no
+(depth d, sum s) holding (u, v), which `_square_density` evaluates. A leaf whose sampling tree has no
 energy or no weight is uniform, 1 / 4π. :func:`sample` descends choosing quadrant q with
 probability s_q / Σ s at each level (its uniform against two of the node's thresholds,
 `SamplingTables`), then places the point uniformly in the leaf quadrant reached (docs/algorithm.md §2.4); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
@@ -358,20 +358,6 @@ def _place_at(slot, depth, corner, seed):
     lo = corner + jnp.stack([q & 1, q >> 1]).astype(jnp.float32) * side
     r = jnp.stack([stream_uniform(seed, MAX_DIR_DEPTH + k) for k in range(2)])
     return jnp.minimum(lo + side * r, jnp.nextafter(lo + side, 0.0))
-
-
-def square_pdf(pool, root, uv):
-    """Density on the unit square of the (built) D-trees at ``root [N]`` at ``uv [2, N]``."""
-    return _square_density(pool, leaf_quadrant(pool, root, uv), _root_norm(pool, root))
-
-
-def square_sample(pool, root, u):
-    """A point drawn from the (built) D-trees at ``root`` with the lane seeds of ``u [2, N]``:
-    ``(uv [2, N], p_square [N])``."""
-    seed = lane_seed(u)
-    slot = descend(pool, root, jnp.zeros(u.shape, jnp.uint32), seed=seed,
-                   drawing=jnp.ones(root.shape, bool), thresholds=_quadrant_splits(pool))
-    return _place(pool, slot, seed), _square_density(pool, slot, _root_norm(pool, root))
 
 
 def _leaf_trees(tree, tables, leaf):
