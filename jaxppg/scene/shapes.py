@@ -84,6 +84,22 @@ def _fan(polygon):
     return [[polygon[0], polygon[i], polygon[i + 1]] for i in range(1, len(polygon) - 1)]
 
 
+def _face_vertex(token: str, counts):
+    """The 1-based ``(v, vt, vn)`` indices of a face's ``v/vt/vn`` token (0: not given;
+    negative indices count back from the ``counts`` read so far). ``IndexError`` when one is
+    out of range or the position is missing."""
+    key = []
+    for part, count in zip((token.split("/") + ["", ""])[:3], counts):
+        i = int(part) if part else 0
+        i = count + 1 + i if i < 0 else i
+        if part and not 1 <= i <= count:
+            raise IndexError(token)
+        key.append(i)
+    if key[0] == 0:
+        raise IndexError(token)
+    return tuple(key)
+
+
 def read_obj(filename) -> Mesh:
     """A Wavefront OBJ with Mitsuba 3's vertex semantics.
 
@@ -99,32 +115,15 @@ def read_obj(filename) -> Mesh:
             if not tokens:
                 continue
             try:
-                if tokens[0] == "v":
-                    v.append([float(t) for t in tokens[1:4]])
-                    if len(v[-1]) != 3:
+                if tokens[0] in ("v", "vn", "vt"):
+                    size = 2 if tokens[0] == "vt" else 3
+                    values = [float(t) for t in tokens[1:1 + size]]
+                    if len(values) != size:
                         raise ValueError
-                elif tokens[0] == "vn":
-                    vn.append([float(t) for t in tokens[1:4]])
-                    if len(vn[-1]) != 3:
-                        raise ValueError
-                elif tokens[0] == "vt":
-                    vt.append([float(t) for t in tokens[1:3]])
-                    if len(vt[-1]) != 2:
-                        raise ValueError
+                    {"v": v, "vn": vn, "vt": vt}[tokens[0]].append(values)
                 elif tokens[0] == "f":
-                    polygon = []
-                    for token in tokens[1:]:
-                        parts = (token.split("/") + ["", ""])[:3]
-                        key = []
-                        for part, count in zip(parts, (len(v), len(vt), len(vn))):
-                            i = int(part) if part else 0
-                            i = count + 1 + i if i < 0 else i
-                            if part and not 1 <= i <= count:
-                                raise IndexError(token)
-                            key.append(i)
-                        if key[0] == 0:
-                            raise IndexError(token)
-                        polygon.append(keys.setdefault(tuple(key), len(keys)))
+                    counts = (len(v), len(vt), len(vn))
+                    polygon = [keys.setdefault(_face_vertex(token, counts), len(keys)) for token in tokens[1:]]
                     if len(polygon) < 3:
                         raise ValueError
                     faces += _fan(polygon)
