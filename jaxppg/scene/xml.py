@@ -202,70 +202,83 @@ def parse_vector3(node: Node, ctx: Context, *, default=0.0, value_attr="value") 
                  for k in "xyz")
 
 
+def _check_attributes(op, allowed, ctx):
+    for k in op.attrs:
+        if k not in allowed:
+            hint = (" (Mitsuba 3 takes the rotation axis as value=\"x, y, z\" or x/y/z)"
+                    if op.tag == "rotate" and k == "axis" else "")
+            raise ctx.error(op, f"unexpected attribute \"{k}\"{hint}")
+
+
+def _translate(op, ctx):
+    _check_attributes(op, {"value", "x", "y", "z"}, ctx)
+    return transform.translate(parse_vector3(op, ctx))
+
+
+def _scale(op, ctx):
+    _check_attributes(op, {"value", "x", "y", "z"}, ctx)
+    if "value" in op.attrs and len(parse_floats(op.attrs["value"], op, ctx)) == 1:
+        s = parse_float(op.attrs["value"], op, ctx)
+        return transform.scale((s, s, s))
+    return transform.scale(parse_vector3(op, ctx, default=1.0))
+
+
+def _rotate(op, ctx):
+    _check_attributes(op, {"value", "x", "y", "z", "angle"}, ctx)
+    if "angle" not in op.attrs:
+        raise ctx.error(op, "missing attribute \"angle\" (degrees)")
+    axis = parse_vector3(op, ctx)
+    if not any(axis):
+        raise ctx.error(op, "the rotation axis is zero")
+    if abs(np.linalg.norm(axis) - 1) > 1e-4:
+        ctx.warn(op, f"rotation axis {axis} is not unit length; like Mitsuba 3 it is "
+                     "used as given, which also scales (and Mitsuba 3 then turns "
+                     "normals as if it did not, jaxppg by the true inverse transpose)",
+                 kind="rotation axes that are not unit length")
+    return transform.rotate(axis, parse_float(op.attrs["angle"], op, ctx, "angle"))
+
+
+def _matrix(op, ctx):
+    _check_attributes(op, {"value"}, ctx)
+    if "value" not in op.attrs:
+        raise ctx.error(op, "missing attribute \"value\"")
+    v = parse_floats(op.attrs["value"], op, ctx)
+    if len(v) == 16:
+        return np.array(v).reshape(4, 4)
+    if len(v) == 9:
+        step = transform.identity()
+        step[:3, :3] = np.array(v).reshape(3, 3)
+        return step
+    raise ctx.error(op, f"a matrix needs 16 (or 9) numbers, got {len(v)}")
+
+
+def _lookat(op, ctx):
+    _check_attributes(op, {"origin", "target", "up"}, ctx)
+    for k in ("origin", "target"):
+        if k not in op.attrs:
+            raise ctx.error(op, f"missing attribute \"{k}\"")
+    vec = {k: parse_vector3(op, ctx, value_attr=k) for k in ("origin", "target", "up") if k in op.attrs}
+    try:
+        return transform.look_at(vec["origin"], vec["target"], vec.get("up"))
+    except ValueError as e:
+        raise ctx.error(op, str(e)) from None
+
+
+TRANSFORM_OPERATIONS = {"translate": _translate, "rotate": _rotate, "scale": _scale, "matrix": _matrix,
+                        "lookat": _lookat}
+
+
 def parse_transform(node, ctx):
     """The matrix of a ``<transform>`` element: its operations composed in document order
     (``translate``, ``rotate``, ``scale``, ``matrix`` row-major, ``lookat``)."""
-    def check(op, allowed):
-        for k in op.attrs:
-            if k not in allowed:
-                hint = (" (Mitsuba 3 takes the rotation axis as value=\"x, y, z\" or x/y/z)"
-                        if op.tag == "rotate" and k == "axis" else "")
-                raise ctx.error(op, f"unexpected attribute \"{k}\"{hint}")
-
     m = transform.identity()
     for op in node.children:
         if op.children:
             raise ctx.error(op, "a transform operation has no children")
-        if op.tag == "translate":
-            check(op, {"value", "x", "y", "z"})
-            step = transform.translate(parse_vector3(op, ctx))
-        elif op.tag == "scale":
-            check(op, {"value", "x", "y", "z"})
-            if "value" in op.attrs and len(parse_floats(op.attrs["value"], op, ctx)) == 1:
-                s = parse_float(op.attrs["value"], op, ctx)
-                step = transform.scale((s, s, s))
-            else:
-                step = transform.scale(parse_vector3(op, ctx, default=1.0))
-        elif op.tag == "rotate":
-            check(op, {"value", "x", "y", "z", "angle"})
-            if "angle" not in op.attrs:
-                raise ctx.error(op, "missing attribute \"angle\" (degrees)")
-            axis = parse_vector3(op, ctx)
-            if not any(axis):
-                raise ctx.error(op, "the rotation axis is zero")
-            if abs(np.linalg.norm(axis) - 1) > 1e-4:
-                ctx.warn(op, f"rotation axis {axis} is not unit length; like Mitsuba 3 it is "
-                             "used as given, which also scales (and Mitsuba 3 then turns "
-                             "normals as if it did not, jaxppg by the true inverse transpose)",
-                         kind="rotation axes that are not unit length")
-            step = transform.rotate(axis, parse_float(op.attrs["angle"], op, ctx, "angle"))
-        elif op.tag == "matrix":
-            check(op, {"value"})
-            if "value" not in op.attrs:
-                raise ctx.error(op, "missing attribute \"value\"")
-            v = parse_floats(op.attrs["value"], op, ctx)
-            if len(v) == 16:
-                step = np.array(v).reshape(4, 4)
-            elif len(v) == 9:
-                step = transform.identity()
-                step[:3, :3] = np.array(v).reshape(3, 3)
-            else:
-                raise ctx.error(op, f"a matrix needs 16 (or 9) numbers, got {len(v)}")
-        elif op.tag == "lookat":
-            check(op, {"origin", "target", "up"})
-            for k in ("origin", "target"):
-                if k not in op.attrs:
-                    raise ctx.error(op, f"missing attribute \"{k}\"")
-            vec = {k: parse_vector3(op, ctx, value_attr=k) for k in ("origin", "target", "up")
-                   if k in op.attrs}
-            try:
-                step = transform.look_at(vec["origin"], vec["target"], vec.get("up"))
-            except ValueError as e:
-                raise ctx.error(op, str(e)) from None
-        else:
+        if op.tag not in TRANSFORM_OPERATIONS:
             raise ctx.error(op, f"unknown transform operation <{op.tag}> (expected translate, "
                                 "rotate, scale, matrix or lookat)")
-        m = step @ m
+        m = TRANSFORM_OPERATIONS[op.tag](op, ctx) @ m
     if not np.all(np.abs(m) <= FLOAT32_MAX):
         raise ctx.error(node, "the composed matrix is not finite in float32 (an entry is NaN, "
                               "Inf or beyond ±3.4e38)")
