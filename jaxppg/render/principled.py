@@ -294,6 +294,22 @@ def eval_pdf(row, wi, wo):
     return value, pdf
 
 
+def _diffuse_and_sheen(p, on_diffuse, w_brdf, abs_ci, abs_co, dot_o):
+    """The diffuse lobe's f·cos (Burley's retro-reflection blended with the subsurface
+    approximation by ``flatness``) and the sheen's, where ``on_diffuse``."""
+    f_o, f_i = _schlick_weight(abs_co), _schlick_weight(abs_ci)
+    retro = 2.0 * p.roughness * jnp.square(dot_o)
+    burley = ((1.0 - 0.5 * f_i) * (1.0 - 0.5 * f_o)
+              + retro * (f_o + f_i + f_o * f_i * (retro - 1.0)))
+    f_ss = (1.0 + (0.5 * retro - 1.0) * f_o) * (1.0 + (0.5 * retro - 1.0) * f_i)
+    subsurface = 1.25 * (f_ss * (1.0 / jnp.where(on_diffuse, abs_co + abs_ci, 1.0) - 0.5) + 0.5)
+    diffuse = jnp.where(on_diffuse, w_brdf * abs_co * warp.INV_PI
+                        * (burley + (subsurface - burley) * p.flatness), 0.0)
+    sheen = jnp.where(on_diffuse & (p.sheen > 0.0) & (p.metallic < 1.0),
+                      p.sheen * (1.0 - p.metallic) * _schlick_weight(jnp.abs(dot_o)) * abs_co, 0.0)
+    return diffuse, sheen
+
+
 def _eval_scalars(row, wi, wo):
     """The channel-independent part of `eval_pdf`: ``((diffuse, grey, tinted), spec,
     transmission, pdf)``, the factors of base_color, 1, base_color / luminance, F_p and
@@ -335,17 +351,8 @@ def _eval_scalars(row, wi, wo):
                           0.25 * p.clearcoat * _schlick(0.04, dot_i, p.eta)
                           * _gtr1_d(h[2], alpha_cc) * g_cc * abs_co, 0.0)
 
-    on_diffuse = active & reflect & front & (w_brdf > 0.0)
-    f_o, f_i = _schlick_weight(abs_co), _schlick_weight(abs_ci)
-    retro = 2.0 * p.roughness * jnp.square(dot_o)
-    burley = ((1.0 - 0.5 * f_i) * (1.0 - 0.5 * f_o)
-              + retro * (f_o + f_i + f_o * f_i * (retro - 1.0)))
-    f_ss = (1.0 + (0.5 * retro - 1.0) * f_o) * (1.0 + (0.5 * retro - 1.0) * f_i)
-    subsurface = 1.25 * (f_ss * (1.0 / jnp.where(on_diffuse, abs_co + abs_ci, 1.0) - 0.5) + 0.5)
-    diffuse = jnp.where(on_diffuse, w_brdf * abs_co * warp.INV_PI
-                        * (burley + (subsurface - burley) * p.flatness), 0.0)
-    sheen = jnp.where(on_diffuse & (p.sheen > 0.0) & (p.metallic < 1.0),
-                      p.sheen * (1.0 - p.metallic) * _schlick_weight(jnp.abs(dot_o)) * abs_co, 0.0)
+    diffuse, sheen = _diffuse_and_sheen(p, active & reflect & front & (w_brdf > 0.0), w_brdf,
+                                        abs_ci, abs_co, dot_o)
 
     # Mitsuba's pdf, its terms in its order
     p_diff, p_cc, p_trans, p_refl = _lobe_probabilities(p, f_d, front)
