@@ -124,76 +124,89 @@ def split_leaves(tree, thr):
 REBUILD_CHUNK = 1 << 12   # nodes of one level handled per step of `rebuild_dtrees`
 
 
+class _Rebuild(NamedTuple):
+    """The building pool under construction (`rebuild_dtrees`), padded by one chunk: per
+    node its children, parent slot, depth and corner, the sampling node it copies (``ref``,
+    -1: none) with that node's quadrant sums and total, the nodes in use and the nodes that
+    did not fit."""
+    child: jnp.ndarray
+    up: jnp.ndarray
+    depth: jnp.ndarray
+    corner: jnp.ndarray
+    ref: jnp.ndarray
+    ref_sums: jnp.ndarray
+    total: jnp.ndarray
+    count: jnp.ndarray
+    dropped: jnp.ndarray
+
+
+def _grow(samp, rho, chunk, lvl, lo, hi, st: _Rebuild) -> _Rebuild:
+    """Quadrants of nodes [lo, lo + chunk) ∩ [lo, hi) at depth ``lvl`` whose energy fraction
+    exceeds ``rho`` get children, copies of the sampling node's (or a quarter of the sums)."""
+    d_cap, cap = samp.child.shape[0], st.child.shape[0]
+    slot = jnp.tile(jnp.arange(4, dtype=jnp.int32), chunk)
+    slot_offset = jnp.stack([slot & 1, slot >> 1]).astype(jnp.float32)   # quadrant corners, in sides
+    parent = lo + jnp.repeat(jnp.arange(chunk, dtype=jnp.int32), 4)
+    rows = lambda a: jax.lax.dynamic_slice_in_dim(a, lo, chunk)
+    c_ref, c_sums, c_total = rows(st.ref), rows(st.ref_sums), rows(st.total)
+    frac = jnp.where(c_total[:, None] > 0,
+                     c_sums / jnp.where(c_total > 0, c_total, 1.0)[:, None],
+                     jnp.float32(0.25) ** lvl)
+    want = (parent < hi) & (frac.reshape(-1) > rho)
+    new = st.count + jnp.cumsum(want).astype(jnp.int32) - 1
+    ok = want & (new < d_cap)
+    tgt = jnp.where(ok, new, cap)
+    rp = jnp.repeat(c_ref, 4)
+    rc = jnp.where(rp >= 0, samp.child[jnp.maximum(rp, 0), slot], -1)
+    new_sums = jnp.where((rc >= 0)[:, None], samp.sums[jnp.maximum(rc, 0)],
+                         (0.25 * c_sums.reshape(-1))[:, None])
+    c_child = jnp.where(ok, new, rows(st.child).reshape(-1)).reshape(chunk, 4)
+    parent_corner = jnp.repeat(jax.lax.dynamic_slice_in_dim(st.corner, lo, chunk, axis=1), 4, axis=1)
+    return _Rebuild(
+        child=jax.lax.dynamic_update_slice_in_dim(st.child, c_child, lo, 0),
+        up=st.up.at[tgt].set(4 * parent + slot, mode="drop"),
+        depth=st.depth.at[tgt].set(lvl + 1, mode="drop"),
+        corner=st.corner.at[:, tgt].set(parent_corner + slot_offset * vecmath.pow2(-lvl), mode="drop"),
+        ref=st.ref.at[tgt].set(rc, mode="drop"),
+        ref_sums=st.ref_sums.at[tgt].set(new_sums, mode="drop"),
+        total=st.total.at[tgt].set(jnp.repeat(c_total, 4), mode="drop"),
+        count=st.count + jnp.sum(ok).astype(jnp.int32),
+        dropped=st.dropped + jnp.sum(want & ~ok).astype(jnp.int32))
+
+
 def rebuild_dtrees(tree, rho):
     """Building D-trees from the sampling ones by the energy-fraction rule: ``(tree, dropped)``.
 
     New nodes are numbered level by level, so a level's nodes are one index range
-    ``[lo, hi)``; each level is handled in steps of `REBUILD_CHUNK` of its nodes, and the
-    cost follows the nodes in use, not the capacity."""
+    ``[lo, hi)``; each level is handled in steps of `REBUILD_CHUNK` of its nodes (`_grow`),
+    and the cost follows the nodes in use, not the capacity."""
     samp = tree.sampling
     d_cap = samp.child.shape[0]
     chunk = min(REBUILD_CHUNK, d_cap)
     leaf = is_leaf(tree)
     rank = (jnp.cumsum(leaf) - 1).astype(jnp.int32)
-    build_root = jnp.where(leaf, rank, 0)
     r = jnp.where(leaf, rank, d_cap)
     src_sums = samp.sums[tree.samp_root]
-    # per-node state, padded by one chunk so that a chunk read at the end stays in bounds
-    cap = d_cap + chunk
-    ref = jnp.full((cap,), -1, jnp.int32).at[r].set(tree.samp_root, mode="drop")
-    ref_sums = jnp.zeros((cap, 4), jnp.float32).at[r].set(src_sums, mode="drop")
-    total = jnp.zeros((cap,), jnp.float32).at[r].set(jnp.sum(src_sums, axis=1), mode="drop")
-    depth = jnp.zeros((cap,), jnp.int32).at[r].set(1, mode="drop")
-    corner = jnp.zeros((2, cap), jnp.float32)
-    child = jnp.full((cap, 4), -1, jnp.int32)
-    up = jnp.full((cap,), -1, jnp.int32)
-    count = jnp.sum(leaf).astype(jnp.int32)
-    slot = jnp.tile(jnp.arange(4, dtype=jnp.int32), chunk)
-    slot_offset = jnp.stack([slot & 1, slot >> 1]).astype(jnp.float32)   # quadrant corners, in sides
-
-    def nodes(lvl, lo, hi, st):
-        """Quadrants of nodes [lo, lo + chunk) ∩ [lo, hi) at depth ``lvl`` get their children."""
-        child, up, depth, corner, ref, ref_sums, total, count, dropped = st
-        parent = lo + jnp.repeat(jnp.arange(chunk, dtype=jnp.int32), 4)
-        rows = lambda a: jax.lax.dynamic_slice_in_dim(a, lo, chunk)
-        c_ref, c_sums, c_total = rows(ref), rows(ref_sums), rows(total)
-        frac = jnp.where(c_total[:, None] > 0,
-                         c_sums / jnp.where(c_total > 0, c_total, 1.0)[:, None],
-                         jnp.float32(0.25) ** lvl)
-        want = (parent < hi) & (frac.reshape(-1) > rho)
-        new = count + jnp.cumsum(want).astype(jnp.int32) - 1
-        ok = want & (new < d_cap)
-        tgt = jnp.where(ok, new, cap)
-        rp = jnp.repeat(c_ref, 4)
-        rc = jnp.where(rp >= 0, samp.child[jnp.maximum(rp, 0), slot], -1)
-        new_sums = jnp.where((rc >= 0)[:, None], samp.sums[jnp.maximum(rc, 0)],
-                             (0.25 * c_sums.reshape(-1))[:, None])
-        c_child = jnp.where(ok, new, rows(child).reshape(-1)).reshape(chunk, 4)
-        child = jax.lax.dynamic_update_slice_in_dim(child, c_child, lo, 0)
-        up = up.at[tgt].set(4 * parent + slot, mode="drop")
-        depth = depth.at[tgt].set(lvl + 1, mode="drop")
-        parent_corner = jnp.repeat(jax.lax.dynamic_slice_in_dim(corner, lo, chunk, axis=1), 4, axis=1)
-        corner = corner.at[:, tgt].set(parent_corner + slot_offset * vecmath.pow2(-lvl), mode="drop")
-        ref = ref.at[tgt].set(rc, mode="drop")
-        ref_sums = ref_sums.at[tgt].set(new_sums, mode="drop")
-        total = total.at[tgt].set(jnp.repeat(c_total, 4), mode="drop")
-        count = count + jnp.sum(ok).astype(jnp.int32)
-        dropped = dropped + jnp.sum(want & ~ok).astype(jnp.int32)
-        return child, up, depth, corner, ref, ref_sums, total, count, dropped
+    cap = d_cap + chunk     # padded so that a chunk read at the end stays in bounds
+    st = _Rebuild(child=jnp.full((cap, 4), -1, jnp.int32), up=jnp.full((cap,), -1, jnp.int32),
+                  depth=jnp.zeros((cap,), jnp.int32).at[r].set(1, mode="drop"),
+                  corner=jnp.zeros((2, cap), jnp.float32),
+                  ref=jnp.full((cap,), -1, jnp.int32).at[r].set(tree.samp_root, mode="drop"),
+                  ref_sums=jnp.zeros((cap, 4), jnp.float32).at[r].set(src_sums, mode="drop"),
+                  total=jnp.zeros((cap,), jnp.float32).at[r].set(jnp.sum(src_sums, axis=1), mode="drop"),
+                  count=jnp.sum(leaf).astype(jnp.int32), dropped=jnp.int32(0))
 
     def level(lvl, carry):
         lo, st = carry
-        hi = st[7]                       # the nodes at depth lvl are [lo, count)
+        hi = st.count                    # the nodes at depth lvl are [lo, count)
         steps = (hi - lo + chunk - 1) // chunk
-        st = jax.lax.fori_loop(0, steps, lambda j, st: nodes(lvl, lo + j * chunk, hi, st), st)
+        st = jax.lax.fori_loop(0, steps, lambda j, st: _grow(samp, rho, chunk, lvl, lo + j * chunk, hi, st), st)
         return hi, st
 
-    st = (child, up, depth, corner, ref, ref_sums, total, count, jnp.int32(0))
-    _, (child, up, depth, corner, _, _, _, count, dropped) = jax.lax.fori_loop(
-        1, MAX_DIR_DEPTH, level, (jnp.int32(0), st))
-    pool = DTreePool(child=child[:d_cap], sums=jnp.zeros((d_cap, 4), jnp.float32), up=up[:d_cap],
-                     depth=depth[:d_cap], corner=corner[:, :d_cap], count=count)
-    return tree._replace(building=pool, build_root=build_root), dropped
+    _, st = jax.lax.fori_loop(1, MAX_DIR_DEPTH, level, (jnp.int32(0), st))
+    pool = DTreePool(child=st.child[:d_cap], sums=jnp.zeros((d_cap, 4), jnp.float32), up=st.up[:d_cap],
+                     depth=st.depth[:d_cap], corner=st.corner[:, :d_cap], count=st.count)
+    return tree._replace(building=pool, build_root=jnp.where(leaf, rank, 0)), st.dropped
 
 
 LEVEL_CHUNK = 1 << 12   # nodes of one level handled per step of `_per_level`
