@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 from .. import backend, vecmath
 from . import bsdf, lights, media as media_ops, texture
-from . import vertices as records
+from . import vertices
 from .sampler import BsdfSampler
 from .geometry import closest_hit, occluded, offset_floor, shadow_ray, spawn, surface
 
@@ -74,7 +74,7 @@ class _State(NamedTuple):
     prev_pdf: jnp.ndarray     # [N] solid-angle pdf of the direction that was sampled last
     prev_delta: jnp.ndarray   # [N] bool: that direction came from a delta lobe (or the camera)
     tally: Tally
-    records: Optional[records.VertexRecords]
+    records: Optional[vertices.VertexRecords]
     index: Optional[jnp.ndarray] = None   # [N] uint32 lane of each path in the batch; None: 0..N-1
     medium: Optional[jnp.ndarray] = None  # [N] int32 medium the path is in; None: no media
     ids: Optional[jnp.ndarray] = None     # [lanes] uint32 path id (RNG stream) per lane; None: the lane
@@ -226,7 +226,7 @@ def _roulette(settings: PathSettings, sampler, depth, throughput, u):
 def _bounce(scene, settings: PathSettings, sampler, key, state: _State):
     """One bounce of the lanes of ``state``: emission found, next-event estimation, the
     continuation direction and Russian roulette. Returns the new state (its records
-    untouched) and, when vertex records are kept, the bounce's `records.BounceRecord`."""
+    untouched) and, when vertex records are kept, the bounce's `vertices.BounceRecord`."""
     n = state.alive.shape[0]
     index = jnp.arange(n, dtype=jnp.uint32) if state.index is None else state.index
     path = index.astype(jnp.int32)
@@ -251,7 +251,7 @@ def _bounce(scene, settings: PathSettings, sampler, key, state: _State):
     tally = _count_selection(state.tally._replace(rays=rays), sampler, v, vs)
     bounce = None
     if keep:
-        bounce = records.BounceRecord(
+        bounce = vertices.BounceRecord(
             index=state.depth, keep=v.active & (vs.pdf > 0), path=path, position=v.s.p,
             direction=vs.direction, throughput=throughput, f_cos=vs.f_cos, pdf=vs.pdf,
             p_bsdf=vs.p_bsdf, p_guide=vs.p_guide, leaf=vs.leaf, delta=vs.delta,
@@ -276,7 +276,7 @@ def _plain_bounce(scene, settings, sampler, key, state: _State) -> _State:
     state, bounce = _bounce(scene, settings, sampler, key, state)
     if bounce is None:
         return state
-    return state._replace(records=records.add_bounce(state.records, bounce, 0))
+    return state._replace(records=vertices.add_bounce(state.records, bounce, 0))
 
 
 def _compact(state: _State) -> _State:
@@ -302,7 +302,7 @@ def _compacted_bounce(scene, settings, sampler, key, state: _State) -> _State:
     into fresh buffers, in place since they alias nothing (stacking the chunks as a ``scan``
     output instead costs a transpose of the whole batch per field); the tally and the vertex
     records are carried too, through the ``cond`` that skips dead chunks: a live chunk writes
-    its `records.BounceRecord` inside it, a dead one records nothing and costs nothing (a
+    its `vertices.BounceRecord` inside it, a dead one records nothing and costs nothing (a
     learning call's first iterations trace 1–4 passes in a batch sized for 8)."""
     n = state.alive.shape[0]
     count = n // CHUNK
@@ -318,7 +318,7 @@ def _compacted_bounce(scene, settings, sampler, key, state: _State) -> _State:
         def traced(sub, rec):
             out, bounce = _bounce(scene, settings, sampler, key, sub)
             if bounce is not None:
-                rec = records.add_bounce(rec, bounce, c * CHUNK)
+                rec = vertices.add_bounce(rec, bounce, c * CHUNK)
             return out.tally, rec, {f: getattr(out, f) for f in fields}
 
         tally, rec, out = jax.lax.cond(c * CHUNK < live, traced,
@@ -381,7 +381,7 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
                    alive=jnp.arange(lanes) < (n if live is None else jnp.minimum(live, n)),
                    prev_pdf=jnp.zeros((lanes,)),
                    prev_delta=jnp.ones((lanes,), bool), tally=_empty_tally(),
-                   records=records.empty(settings.record_vertices, lanes) if keep else None,
+                   records=vertices.empty(settings.record_vertices, lanes) if keep else None,
                    index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None,
                    medium=None if scene.media is None else media_ops.camera_media(scene.media,
                                                                                   lanes),
