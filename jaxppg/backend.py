@@ -23,6 +23,8 @@ import os
 import jax
 import jax.numpy as jnp
 
+from .errors import JaxppgError
+
 CHOICES = ("once", "take", "running_count", "sincos_2pi", "atan2")
 
 
@@ -30,6 +32,10 @@ def plain(choice: str) -> bool:
     """Whether ``choice`` (one of `CHOICES`) is the plain JAX operation in programs traced now:
     off the CPU backend, or named in ``JAXPPG_PLAIN``."""
     named = {c.strip() for c in os.environ.get("JAXPPG_PLAIN", "").split(",") if c.strip()}
+    unknown = named - set(CHOICES) - {"all"}
+    if unknown:
+        raise JaxppgError(f"JAXPPG_PLAIN={os.environ['JAXPPG_PLAIN']!r}: {', '.join(sorted(unknown))} "
+                          f"is not one of {', '.join(CHOICES)} or all")
     return jax.default_backend() != "cpu" or choice in named or "all" in named
 
 

@@ -9,6 +9,7 @@ import pytest
 
 import jaxppg
 from jaxppg import backend
+from jaxppg.errors import JaxppgError
 from jaxppg.render.driver import render_path
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
@@ -41,5 +42,9 @@ def test_plain_is_named_and_off_the_cpu(monkeypatch):
     assert backend.plain("once") and backend.plain("atan2") and not backend.plain("take")
     monkeypatch.setenv("JAXPPG_PLAIN", "")
     assert not any(backend.plain(c) for c in backend.CHOICES)
+    monkeypatch.setenv("JAXPPG_PLAIN", "onse")
+    with pytest.raises(JaxppgError, match="JAXPPG_PLAIN='onse': onse is not one of"):
+        backend.plain("once")
+    monkeypatch.setenv("JAXPPG_PLAIN", "")
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert all(backend.plain(c) for c in backend.CHOICES)
