@@ -16,7 +16,8 @@ jaxppg supports:
   some diffuse reflectances (second stream);
 - from a third stream, some objects' BSDFs replaced by a ``plastic`` or ``roughplastic``
   (Beckmann or GGX) or a ``principled`` BSDF of random parameters, or wrapped in a ``mask``
-  (a constant or checkerboard opacity);
+  (a constant or checkerboard opacity; a scene with masks has an environment, black in a
+  closed room, and no hidden emitters);
 - BSDFs ``diffuse``, ``conductor``, ``roughconductor``, ``dielectric``, ``roughdielectric``
   (GGX, various IORs), ``twosided`` and, more rarely, Mitsuba's named conductors
   (``material``) and ``thindielectric`` at random;
@@ -397,6 +398,13 @@ def random_scene(seed: int, width=32, height=24) -> RandomScene:
     max_depth = int(rng.choice([1, 2, 3, 4, 5, 6, 8, -1]))
     rr_depth = int(rng.integers(1, 7))
     hide = bool(rng.random() < 0.2)
+    if any("mask" in kinds for kinds in b.features["bsdfs"]):
+        # Mitsuba 3 drops the radiance of a camera path that crossed only null lobes and left
+        # the scene when there is no visible environment, the light NEE found at the holes
+        # included (docs/scenes.md); a black environment and visible emitters keep it
+        hide = False
+        if env is None:
+            env = np.zeros(3)
     b.features.update(max_depth=max_depth, rr_depth=rr_depth, hide_emitters=hide,
                       environment=env is not None)
     environment = (f'<emitter type="constant">{_rgb("radiance", env)}</emitter>' if env is not None else "")

@@ -52,7 +52,7 @@ def _padded(fn, size):
 
 
 EVAL_PDF = _padded(principled.eval_pdf, 1 << 18)
-SAMPLE = _padded(lambda *a: bsdf.BSDFSample(*principled.sample(*a)), 1 << 17)
+SAMPLE = _padded(lambda *a: bsdf.opaque_sample(*principled.sample(*a)), 1 << 17)
 
 
 def _row(props):

@@ -63,6 +63,41 @@ def test_hidden_emitters_let_camera_rays_through(tmp_path):
     assert not np.any(image)
 
 
+MASKED_PLANE = """<scene version="3.0.0">
+  <integrator type="path"><boolean name="hide_emitters" value="{hide}"/></integrator>
+  <sensor type="perspective">
+    <float name="fov" value="40"/>
+    <transform name="to_world"><lookat origin="0, 1, 0.3" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/>
+      <rfilter type="box"/></film>
+  </sensor>
+  <shape type="rectangle">
+    <transform name="to_world"><scale value="10"/><rotate x="1" angle="-90"/></transform>
+    <bsdf type="mask"><float name="opacity" value="{opacity}"/>
+      <bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf></bsdf>
+  </shape>
+  <emitter type="constant"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>
+</scene>"""
+
+
+@pytest.mark.parametrize("nee", ["always", "never"])
+@pytest.mark.parametrize("hide", [False, True])
+def test_environment_through_a_mask(tmp_path, nee, hide):
+    """A plane of opacity o over a diffuse ρ under a constant environment Le: the camera sees
+    o ρ Le reflected and, through the holes, (1 − o) Le of the environment, which
+    ``hide_emitters`` hides there as it does to camera rays that miss (Mitsuba 3)."""
+    opacity, rho, le = 0.6, 0.5, 2.0
+    scene = load(MASKED_PLANE.format(hide=str(hide).lower(), opacity=opacity, rho=rho, le=le), tmp_path)
+    image, var, _ = render_with_variance(scene, 512, nee=nee, seed=2)
+    expected = opacity * rho * le + (0.0 if hide else (1 - opacity) * le)
+    z_mean = z_scores(image.mean(), var.sum() / image.size ** 2, expected)
+    assert abs(z_mean) < 5, (image.mean(), expected)
+    blocks, block_var = block_means(image, var, 4)
+    z = z_scores(blocks, block_var, expected)
+    assert np.max(np.abs(z)) < bonferroni_z(z.size), (blocks.min(), blocks.max(), expected)
+    assert np.sqrt(var.sum()) / image.size < 0.02 * expected / 5
+
+
 EMPTY = """<scene version="3.0.0">
   <sensor type="perspective">
     <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="6"/>

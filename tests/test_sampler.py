@@ -48,7 +48,7 @@ class SphereMixture(NamedTuple):
         return VertexSample(direction=direction, weight=jnp.where(ok, f_cos / p, 0.0), pdf=p,
                             delta=jnp.zeros(p.shape, bool), f_cos=f_cos, p_bsdf=p_bsdf,
                             p_guide=jnp.full(p.shape, 1.0 / (4.0 * math.pi)),
-                            leaf=jnp.zeros(p.shape, jnp.int32))
+                            leaf=jnp.zeros(p.shape, jnp.int32), null=jnp.zeros(p.shape, bool))
 
     def pdf(self, g, region, frame, p_bsdf, wo):
         mixed = self.alpha * p_bsdf + (1.0 - self.alpha) / (4.0 * math.pi)

@@ -108,4 +108,4 @@ def sample(guide: Guide, g, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -
         f_cos=jnp.where(mixed, f_cos, bs.weight * bs.pdf),
         p_bsdf=jnp.where(mixed, p_bsdf, bs.pdf),
         p_guide=jnp.where(mixed, p_guide, 0.0),
-        leaf=leaf)
+        leaf=leaf, null=bs.null & ~use_guide)

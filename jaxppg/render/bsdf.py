@@ -387,11 +387,18 @@ def pack_materials(materials) -> Materials:
 
 class BSDFSample(NamedTuple):
     """A sampled direction: ``weight = f |cos θo| / pdf``; for a delta lobe ``pdf`` is the
-    discrete lobe probability and ``weight`` the lobe's throughput; 0 and 0 when invalid."""
+    discrete lobe probability and ``weight`` the lobe's throughput; 0 and 0 when invalid.
+    ``null``: the sample is a mask's null lobe (a delta that passes straight on)."""
     wo: object      # [3, N]
     weight: object  # [3, N]
     pdf: object     # [N]
     delta: object   # bool [N]
+    null: object    # bool [N]
+
+
+def opaque_sample(wo, weight, pdf, delta) -> BSDFSample:
+    """The sample of a BSDF without a null lobe."""
+    return BSDFSample(wo, weight, pdf, delta, jnp.zeros_like(delta))
 
 
 def gather(mats, mid) -> Materials:
@@ -621,7 +628,7 @@ def _sample_opaque(g, wi, u_lobe, u_dir):
     bs = _if_all_diffuse(_sample_diffuse, _sample_general, g, wi, u_lobe, u_dir)
     if g.principled is None:
         return bs
-    return _with_principled(lambda *a: BSDFSample(*principled.sample(*a)), g, bs, wi, u_lobe, u_dir)
+    return _with_principled(lambda *a: opaque_sample(*principled.sample(*a)), g, bs, wi, u_lobe, u_dir)
 
 
 # the largest float32 below 1: a rescaled lobe uniform stays in [0, 1)
@@ -637,7 +644,7 @@ def _sample_masked(g, wi, u_lobe, u_dir):
     u = jnp.minimum(u_lobe / jnp.where(nested, o, 1.0), _BELOW_ONE)
     bs = _sample_opaque(g, wi, u, u_dir)
     return BSDFSample(wo=jnp.where(nested, bs.wo, -wi), weight=jnp.where(nested, bs.weight, 1.0),
-                      pdf=jnp.where(nested, bs.pdf * o, 1.0 - o), delta=bs.delta | ~nested)
+                      pdf=jnp.where(nested, bs.pdf * o, 1.0 - o), delta=bs.delta | ~nested, null=~nested)
 
 
 def _sample_diffuse(g, wi, u_lobe, u_dir):
@@ -648,7 +655,7 @@ def _sample_diffuse(g, wi, u_lobe, u_dir):
     x, y, z = once(warp.cosine_hemisphere, u_dir)
     p = z * warp.INV_PI
     valid = (wi[2] > 0.0) & (z > 0.0) & (p > 0.0)
-    return BSDFSample(jnp.stack([x, y, z * s]), jnp.where(valid, g.reflectance, 0.0),
+    return opaque_sample(jnp.stack([x, y, z * s]), jnp.where(valid, g.reflectance, 0.0),
                       jnp.where(valid, p, 0.0), jnp.zeros_like(valid))
 
 
@@ -660,7 +667,7 @@ def _sample_general(g, wi, u_lobe, u_dir):
     tint = jnp.where(sel_r, g.reflectance, g.transmittance * eta_ti * eta_ti)
     tint = tint * jnp.where(is_cond, fresnel.conductor(dot_i, g.cond_eta, g.cond_k), 1.0)
     weight = tint * w_lobe + _if_plastic(_tinted, g, w_base)
-    return BSDFSample(wo, jnp.where(valid, weight, 0.0), p, delta)
+    return opaque_sample(wo, jnp.where(valid, weight, 0.0), p, delta)
 
 
 def _sample_direction(g, wi, u_lobe, u_dir):

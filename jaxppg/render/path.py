@@ -15,7 +15,8 @@ has no medium and the program is the plain path tracer's.
 Depth semantics are Mitsuba 3's: ``max_depth`` counts path segments, so 1 renders only
 directly visible emitters, 2 adds direct illumination, -1 is unbounded. ``hide_emitters``
 hides what camera rays see directly, also as in Mitsuba 3: the environment is black to them,
-and area lights are transparent to them (they go on to what lies behind).
+also through a mask's holes (to a path that has crossed only null lobes), and area lights
+are transparent to them (they go on to what lies behind).
 
 The continuation direction comes from a direction sampler (`jaxppg.render.sampler`): the
 BSDF's own by default, or a guide (the guided integrator's BSDF/SD-tree mixture,
@@ -78,6 +79,9 @@ class _State(NamedTuple):
     index: Optional[jnp.ndarray] = None   # [N] uint32 lane of each path in the batch; None: 0..N-1
     medium: Optional[jnp.ndarray] = None  # [N] int32 medium the path is in; None: no media
     ids: Optional[jnp.ndarray] = None     # [lanes] uint32 path id (RNG stream) per lane; None: the lane
+    # [N] bool: the path has crossed only null lobes (mask holes) so far: the environment it
+    # finds is what the camera sees directly; None: no hidden emitters or no masks
+    background: Optional[jnp.ndarray] = None
 
 
 def _uniforms(seed, depth, index, dims):
@@ -168,7 +172,11 @@ def _emission_found(scene, settings: PathSettings, state: _State, v: _Vertex, ne
     environment on a miss), and where it was MIS-weighted against NEE."""
     n = state.alive.shape[0]
     d = state.direction
-    show = jnp.logical_not(settings.hide_emitters) | (state.depth > 0)
+    show = True
+    if settings.hide_emitters:
+        show = state.depth > 0     # camera rays have skipped the area lights in front
+        if state.background is not None:
+            show = jnp.where(v.s.valid, show, ~state.background)
     emitted = backend.once(_emission, scene.lights, scene.tris, v.s, d)
     mis_weighted = jnp.zeros((n,), bool)
     w_emit = 1.0
@@ -268,7 +276,8 @@ def _bounce(scene, settings: PathSettings, sampler, key, state: _State):
                   direction=vs.direction,
                   throughput=jnp.where(alive, throughput, 0.0), radiance=radiance, alive=alive,
                   prev_pdf=vs.pdf, prev_delta=vs.delta, tally=tally, records=state.records,
-                  index=state.index, medium=medium, ids=state.ids), bounce
+                  index=state.index, medium=medium, ids=state.ids,
+                  background=None if state.background is None else state.background & vs.null), bounce
 
 
 def _plain_bounce(scene, settings, sampler, key, state: _State) -> _State:
@@ -286,11 +295,12 @@ def _compact(state: _State) -> _State:
 
 
 _LANE_FIELDS = ("origin", "direction", "throughput", "radiance", "alive", "prev_pdf",
-                "prev_delta", "index", "medium")
+                "prev_delta", "index", "medium", "background")
 
 
 def _lane_fields(state: _State):
-    """The per-lane fields that ``state`` has (``medium`` only in scenes with media)."""
+    """The per-lane fields that ``state`` has (``medium`` only in scenes with media,
+    ``background`` only with hidden emitters and masks)."""
     return tuple(f for f in _LANE_FIELDS if getattr(state, f) is not None)
 
 
@@ -385,7 +395,9 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
                    index=jnp.arange(lanes, dtype=jnp.uint32) if chunked else None,
                    medium=None if scene.media is None else media_ops.camera_media(scene.media,
                                                                                   lanes),
-                   ids=None if ids is None else jnp.pad(ids, (0, pad)))
+                   ids=None if ids is None else jnp.pad(ids, (0, pad)),
+                   background=(jnp.ones((lanes,), bool)
+                               if settings.hide_emitters and scene.materials.opacity is not None else None))
     if chunked:
         step = lambda st: _compacted_bounce(scene, settings, sampler, key, st)
     else:

@@ -38,6 +38,7 @@ class VertexSample(NamedTuple):
     p_bsdf: jnp.ndarray     # [N]
     p_guide: jnp.ndarray    # [N]
     leaf: jnp.ndarray       # [N] int32 the sampler's region of the vertex
+    null: jnp.ndarray       # [N] bool: a mask's null lobe (`bsdf.BSDFSample.null`)
 
 
 class DirectionSampler(Protocol):
@@ -68,7 +69,7 @@ class BsdfSampler(NamedTuple):
         return VertexSample(direction=vecmath.to_world(bs.wo, *frame), weight=bs.weight,
                             pdf=bs.pdf, delta=bs.delta, f_cos=bs.weight * bs.pdf,
                             p_bsdf=bs.pdf, p_guide=jnp.zeros_like(bs.pdf),
-                            leaf=jnp.zeros(bs.pdf.shape, jnp.int32))
+                            leaf=jnp.zeros(bs.pdf.shape, jnp.int32), null=bs.null)
 
     def pdf(self, g, region, frame, p_bsdf, wo):
         return p_bsdf
