@@ -89,7 +89,7 @@ def main():
         print(f"{'spp':>6} {'method':<22}{'relMSE':>12}{'seconds':>10}{'vs PT':>8}{'relMSE·s vs PT':>17}"
               f"{'compile s':>11}")
         for spp in args.spp:
-            pt_image, pt_stats, _ = render_path(scene, spp=spp, nee="always" if nee == "always" else "never")
+            pt_image, _, pt_stats, *_ = render_path(scene, spp=spp, nee="always" if nee == "always" else "never")
             pt = rel_mse(pt_image, ref, ref_variance)
             pt_cost = pt * pt_stats["render_seconds"]
             print(f"{spp:>6} {'pt':<22}{pt:>12.4g}{pt_stats['render_seconds']:>10.2f}{1.0:>8.2f}{1.0:>17.2f}"
@@ -104,7 +104,7 @@ def main():
                 print(f"{spp:>6} {label:<22}{err:>12.4g}{result.stats['render_seconds']:>10.2f}{err / pt:>8.2f}"
                       f"{cost / pt_cost:>17.2f}{result.stats['compile_seconds']:>11.1f}")
             seconds = result.stats["render_seconds"]
-            pt_image, pt_stats, _ = render_path(scene, seconds=seconds, nee="always" if nee == "always" else "never")
+            pt_image, _, pt_stats, *_ = render_path(scene, seconds=seconds, nee="always" if nee == "always" else "never")
             pt_t = rel_mse(pt_image, ref, ref_variance)
             print(f"{spp:>6} {'pt, equal time':<22}{pt_t:>12.4g}{pt_stats['render_seconds']:>10.2f}"
                   f"   {label}/pt at equal time {err / pt_t:.2f}; cost per sample "

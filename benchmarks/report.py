@@ -167,7 +167,7 @@ def _first_vertex_alpha(arrays, width, height, samples, tree, alphas, key):
 
 
 def alpha_map(scene, result, params, seed=0):
-    """``[H, W]`` α per pixel from a `GuidedRender`'s SD-tree (`_first_vertex_alpha`)."""
+    """``[H, W]`` α per pixel from a guided `RenderResult`'s SD-tree (`_first_vertex_alpha`)."""
     alphas = selection_probabilities(result.tree, params)
     return np.asarray(_first_vertex_alpha(scene.arrays, scene.width, scene.height, ALPHA_SAMPLES,
                                           result.tree, alphas, jax.random.key(seed)))
@@ -243,8 +243,8 @@ class Measurements:
     def pt(self, name, spp=None, seconds=None):
         key = (name, "pt", "spp" if seconds is None else "time", spp if seconds is None else seconds)
         if self.find(*key) is None:
-            image, stats, _ = render_path(self.scene(name), spp=spp, seconds=seconds,
-                                          nee=pt_nee(self.nee[name]), seed=self.config.seed)
+            image, _, stats, *_ = render_path(self.scene(name), spp=spp, seconds=seconds,
+                                              nee=pt_nee(self.nee[name]), seed=self.config.seed)
             self._record(key, image, seconds=stats["render_seconds"],
                          compile_seconds=stats["compile_seconds"], spp=stats["spp"])
         return self.find(*key)

@@ -41,9 +41,9 @@ n = int(DEVICES)
 out = {"integrator": INTEGRATOR, "devices_per_process": n, "processes": jax.process_count(),
        "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"}
 if INTEGRATOR == "path":
-    _, stats = jaxppg.render(scene, spp=int(SPP), integrator="path", devices=n)
+    stats = jaxppg.render(scene, spp=int(SPP), integrator="path", devices=n).stats
 else:
-    _, stats = jaxppg.render(scene, spp=int(SPP), integrator="ppg", preset="improved", devices=n)
+    stats = jaxppg.render(scene, spp=int(SPP), integrator="ppg", preset="improved", devices=n).stats
     learning = [it["seconds"] for it in stats["iterations"][:-1]]
     out["learning_seconds"] = sum(learning)
 mesh = mesh_ops.mesh(n)

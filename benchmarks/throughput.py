@@ -73,7 +73,7 @@ def time_jaxppg(scene_path, res, spp, repeats, nee, accel, integrator):
     scene = jaxppg.load_scene(scene_path, accel=accel, res=str(res))
     load = time.perf_counter() - t0
     if integrator == "path":
-        render = lambda seed: render_path(scene, spp=spp, nee=nee, seed=seed)[1]
+        render = lambda seed: render_path(scene, spp=spp, nee=nee, seed=seed).stats
     else:
         params = parameters.resolve("improved")
         render = lambda seed: render_ppg(scene, params, spp=spp, nee=nee, seed=seed).stats

@@ -74,7 +74,8 @@ def check_render_arguments(scene, spp, seconds, integrator, nee, seed, preset, p
 
 def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed=0,
            preset=None, params=None, progress=None, stop=None, devices=None):
-    """Render ``scene``; returns ``(image [H, W, 3] float32 numpy array, stats dict)``.
+    """Render ``scene``; returns a `RenderResult`: the image ``[H, W, 3]`` (float32 numpy),
+    its per-pixel variance, the stats dict, and for ppg the SD-tree and α.
 
     ``spp`` samples per pixel, or a time budget in ``seconds``; with neither, the scene's
     sampler ``sample_count``. ``integrator``: ``path`` or ``ppg`` (default: the scene's).
@@ -96,9 +97,9 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
             names = ", ".join(list(params or {}) + (["preset"] if preset else []))
             raise JaxppgError(f"{names}: guided-integrator settings need integrator ppg")
         _warn_unreached_lights(scene, nee or "always")
-        image, stats, _ = render_path(scene, spp=spp, seconds=seconds, nee=nee or "always",
-                                      seed=seed, progress=progress, stop=stop, devices=devices)
-        return image, _warn_rejected(stats)
+        result = render_path(scene, spp=spp, seconds=seconds, nee=nee or "always",
+                             seed=seed, progress=progress, stop=stop, devices=devices)
+        return result._replace(stats=_warn_rejected(result.stats))
     xml = scene.description.integrator.params if scene.description.integrator.type == "guided_path" else {}
     settings = parameters.resolve(preset, xml, params)
     nee = nee or str(xml.get("nee", "never"))
@@ -110,7 +111,7 @@ def render(scene: Scene, spp=None, seconds=None, integrator=None, nee=None, seed
         spp, seconds = (int(xml["budget"]), None) if kind == "spp" else (None, float(xml["budget"]))
     result = render_ppg(scene, settings, spp=spp, seconds=seconds, nee=nee, seed=seed,
                         progress=progress, stop=stop, devices=devices)
-    return result.image, _warn_rejected(result.stats)
+    return result._replace(stats=_warn_rejected(result.stats))
 
 
 def _warn_unreached_lights(scene, nee):

@@ -120,11 +120,12 @@ def _render(args):
             io.check_output(args.stats, "--stats")
     scene = api.load_scene(scene_path, accel=defaults.pop(ACCEL_PARAMETER, "auto"), **defaults)
     with interrupt.signals(interrupt.Stop()) as stop:
-        image, stats = api.render(scene, spp=args.spp, seconds=args.seconds,
-                                  integrator=args.integrator, nee=args.nee, seed=args.seed,
-                                  preset=args.preset, params=guided, stop=stop, devices=args.devices)
+        result = api.render(scene, spp=args.spp, seconds=args.seconds,
+                            integrator=args.integrator, nee=args.nee, seed=args.seed,
+                            preset=args.preset, params=guided, stop=stop, devices=args.devices)
+        stats = result.stats
         if writer:
-            io.write_render(out, image, args.stats, stats)
+            io.write_render(out, result.image, args.stats, stats)
     if not writer:
         return EXIT_STATUS.get(stats["partial_reason"], 0)
     print(f"{out}: {stats['width']}x{stats['height']}, {stats['spp']} spp in "

@@ -8,15 +8,13 @@ from typing import NamedTuple
 import numpy as np
 
 import jaxppg
-from jaxppg.render import film as film_ops
 from jaxppg.render.driver import render_path
 
 
 def render_with_variance(scene, spp, nee="always", seed=0):
     """jaxppg render: ``(mean [H, W, 3], variance of each pixel mean [H, W, 3], stats)``."""
-    image, stats, film = render_path(scene, spp=spp, nee=nee, seed=seed)
-    var = np.asarray(film_ops.to_image(film_ops.sample_variance(film), scene.width, scene.height))
-    return image, var / spp, stats
+    result = render_path(scene, spp=spp, nee=nee, seed=seed)
+    return result.image, result.variance, result.stats
 
 
 def block_means(image, var_of_mean, block):

@@ -1,5 +1,7 @@
 """The Python API refuses unusable arguments with one `JaxppgError` naming the argument, in
-Python's terms, before any work starts."""
+Python's terms, before any work starts; a render returns one `RenderResult` whichever the
+integrator."""
+import numpy as np
 import pytest
 
 import jaxppg
@@ -38,3 +40,19 @@ def test_bad_render_arguments_are_one_error(scene, kwargs, needle):
 def test_a_path_instead_of_a_scene_says_how_to_load_it():
     with pytest.raises(JaxppgError, match="load_scene"):
         jaxppg.render("scenes/cornell-box.xml", spp=1)
+
+
+@pytest.mark.parametrize("integrator", ["path", "ppg"])
+def test_a_render_is_one_result_whose_variance_is_its_noise(integrator):
+    """Two renders of different seeds differ by their noise: (a − b)² over var_a + var_b has
+    mean 1 (a variance not divided by the sample count, 16 here, is 16 times too large); the
+    guided one also returns its SD-tree and α per spatial node, in [0, 1]."""
+    scene = jaxppg.load_scene(res=16)
+    a, b = (jaxppg.render(scene, spp=16, integrator=integrator, nee="always", seed=s) for s in (1, 2))
+    assert isinstance(a, jaxppg.RenderResult) and a.image.shape == a.variance.shape == (16, 16, 3)
+    ratio = np.mean((a.image - b.image) ** 2 / np.maximum(a.variance + b.variance, 1e-12))
+    assert 0.5 < ratio < 2, ratio
+    if integrator == "path":
+        assert a.tree is None and a.alpha is None
+    else:
+        assert a.alpha.shape == a.tree.payload.theta.shape and np.all((a.alpha >= 0) & (a.alpha <= 1))

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxppg import cli, io
+from jaxppg import RenderResult, cli, io
 
 STATS_KEYS = {"scene", "integrator", "spp", "width", "height", "compile_seconds",
               "render_seconds", "paths_per_second", "device", "paths", "partial",
@@ -115,7 +115,7 @@ def test_a_failed_write_leaves_no_output(tmp_path, monkeypatch, capsys):
     stats = {"width": 4, "height": 4, "spp": 1, "render_seconds": 0.0, "paths_per_second": 0.0,
              "compile_seconds": 0.0, "device": "cpu", "paths": 16, "partial": False,
              "partial_reason": None}
-    monkeypatch.setattr(cli.api, "render", lambda *a, **k: (np.ones((4, 4, 3), np.float32), stats))
+    monkeypatch.setattr(cli.api, "render", lambda *a, **k: RenderResult(np.ones((4, 4, 3), np.float32), None, stats))
 
     def full_disk(tmp, data):
         raise OSError(28, "No space left on device", tmp)
@@ -126,7 +126,7 @@ def test_a_failed_write_leaves_no_output(tmp_path, monkeypatch, capsys):
     assert list(tmp_path.iterdir()) == []
     monkeypatch.undo()
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(cli.api, "render", lambda *a, **k: (np.ones((4, 4, 3), np.float32), stats))
+    monkeypatch.setattr(cli.api, "render", lambda *a, **k: RenderResult(np.ones((4, 4, 3), np.float32), None, stats))
     assert cli.main(["render", "--out", "x.exr", "--stats", "x.json"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.exr", "x.json", "x.png"]
 

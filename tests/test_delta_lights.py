@@ -179,7 +179,7 @@ def test_without_nee_delta_lights_give_nothing(tmp_path):
     scene = load(ROOM.replace("LIGHTS", POINT + SPOT), tmp_path, spp="1")
     with pytest.warns(UserWarning, match=r"2 delta light\(s\) \(point, spot\) .* nee='never' "
                                          "they light nothing"):
-        image, _ = jaxppg.render(scene, nee="never")
+        image = jaxppg.render(scene, nee="never").image
     assert np.all(image == 0)
 
 

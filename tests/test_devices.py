@@ -80,9 +80,9 @@ def test_path_on_four_devices_traces_the_paths_of_one(tmp_path, res, accel, meth
     r = run_forced(tmp_path, f"""
         driver.MAX_PATHS_PER_LAUNCH = {res} * {res} * 2
         scene = jaxppg.load_scene(SCENE, res="{res}", accel="{accel}")
-        one, s1, f1 = driver.render_path(scene, spp=12, seed=7, devices=1)
-        four, s4, f4 = driver.render_path(scene, spp=12, seed=7, devices=4)
-        np.savez(OUT, one=one, four=four, m2_one=np.asarray(f1.m2), m2_four=np.asarray(f4.m2),
+        f1, s1 = driver.path_film(scene, spp=12, seed=7, devices=1)
+        f4, s4 = driver.path_film(scene, spp=12, seed=7, devices=4)
+        np.savez(OUT, one=np.asarray(f1.mean), four=np.asarray(f4.mean), m2_one=np.asarray(f1.m2), m2_four=np.asarray(f4.m2),
                  n_one=np.asarray(f1.samples), n_four=np.asarray(f4.samples),
                  rays=[s1["rays"], s4["rays"]], devices=[s1["devices"], s4["devices"]],
                  paths=[s1["paths"], s4["paths"]], accel=[s1["accel"], s4["accel"]])
@@ -137,9 +137,9 @@ def test_a_single_launch_is_shared_by_the_devices(tmp_path):
                                     driver.mesh_ops.mesh(4), jax.random.key(5), 1)
         launcher.compile(interrupt.Stop())
         film, _ = launcher(launcher.film, 0, 1, tiles, True)
-        one, s1, _ = driver.render_path(scene, spp=4, seed=5, devices=1)
-        four, s4, _ = driver.render_path(scene, spp=4, seed=5, devices=4)
-        np.savez(OUT, one=one, four=four, rays=[s1["rays"], s4["rays"]],
+        one = driver.render_path(scene, spp=4, seed=5, devices=1)
+        four = driver.render_path(scene, spp=4, seed=5, devices=4)
+        np.savez(OUT, one=one.image, four=four.image, rays=[one.stats["rays"], four.stats["rays"]],
                  device_samples=np.asarray(film.samples))
     """)
     quarters = np.repeat(np.eye(4, dtype=int), 64, axis=1) * 4      # device d: pixels 64d … 64d + 63
@@ -154,7 +154,8 @@ def test_devices_reach_the_renderer_and_bad_counts_are_refused(monkeypatch):
     from jaxppg.errors import JaxppgError
     scene = jaxppg.load_scene(ROOT / "scenes" / "cornell-box.xml", res=8)
     seen = {}
-    monkeypatch.setattr(api, "render_path", lambda *a, **k: (seen.update(k), (None, {"rejected_samples": 0}, None))[1])
+    monkeypatch.setattr(api, "render_path",
+                        lambda *a, **k: (seen.update(k), jaxppg.RenderResult(None, None, {"rejected_samples": 0}))[1])
     jaxppg.render(scene, spp=1, integrator="path", devices=1)
     assert seen["devices"] == 1
     for bad in (0, 2, 1.5, True, "1"):     # this process has one device
@@ -301,9 +302,10 @@ def test_two_processes_render_the_image_of_one(tmp_path):
     procs = _start_processes(tmp_path, """
         driver.MAX_PATHS_PER_LAUNCH = 16 * 16 * 2
         scene = jaxppg.load_scene(SCENE)
-        image, stats, _ = driver.render_path(scene, spp=12, seed=7)
+        r = driver.render_path(scene, spp=12, seed=7)
         if distributed.is_writer():
-            np.savez(OUT, image=image, devices=stats["devices"], processes=stats["processes"], rays=stats["rays"])
+            np.savez(OUT, image=r.image, devices=r.stats["devices"], processes=r.stats["processes"],
+                     rays=r.stats["rays"])
     """)
     results = _finish(procs, 600)
     for code, err in results:
@@ -312,8 +314,8 @@ def test_two_processes_render_the_image_of_one(tmp_path):
     many = dict(np.load(tmp_path / "out0.npz"))
     one = run_forced(tmp_path, """
         driver.MAX_PATHS_PER_LAUNCH = 16 * 16 * 2
-        image, stats, _ = driver.render_path(jaxppg.load_scene(SCENE), spp=12, seed=7, devices=1)
-        np.savez(OUT, image=image, rays=stats["rays"])
+        r = driver.render_path(jaxppg.load_scene(SCENE), spp=12, seed=7, devices=1)
+        np.savez(OUT, image=r.image, rays=r.stats["rays"])
     """, devices=1)
     assert many["devices"] == 4 and many["processes"] == 2 and many["rays"] == one["rays"]
     np.testing.assert_allclose(many["image"], one["image"], rtol=1e-5, atol=1e-6 * one["image"].max())
@@ -341,8 +343,8 @@ def test_processes_stop_together(tmp_path):
         driver.MAX_PATHS_PER_LAUNCH = 16 * 16 * 2
         scene = jaxppg.load_scene(SCENE)
         stop = interrupt.Stop()
-        _, stopped, _ = driver.render_path(scene, spp=64, seed=1, stop=stop, progress=StopInProcessOne(stop))
-        _, budget, _ = driver.render_path(scene, seconds=3.0, seed=1)
+        stopped = driver.render_path(scene, spp=64, seed=1, stop=stop, progress=StopInProcessOne(stop)).stats
+        budget = driver.render_path(scene, seconds=3.0, seed=1).stats
         np.savez(OUT, reason=str(stopped["partial_reason"]), spp=stopped["spp"], budget_spp=budget["spp"],
                  budget_partial=budget["partial"])
     """, devices=1)

@@ -334,7 +334,7 @@ class Fuzzer:
                 and scene.width * scene.height <= RENDER_PIXELS):
             self.rendered += 1
             with time_limit(10 * CASE_SECONDS):
-                image, _ = api.render(scene, spp=1, integrator="path")
+                image = api.render(scene, spp=1, integrator="path").image
             assert image.shape == (scene.height, scene.width, 3)
             assert np.all(np.isfinite(image))
 

@@ -48,13 +48,14 @@ def test_tiled_render_covers_every_pixel_once_per_sample(box, monkeypatch):
     """With 100 paths per launch the 256 pixels take 3 tiles, the last one running past the
     film: every pixel still gets exactly spp samples, and the image agrees with the untiled
     one within their noise (a dropped or doubled tile would be off by its whole share)."""
-    whole, _, whole_film = driver.render_path(box, spp=32, seed=1)
+    whole_film, _ = driver.path_film(box, spp=32, seed=1)
     monkeypatch.setattr(driver, "MAX_PATHS_PER_LAUNCH", 100)
-    tiled, stats, film = driver.render_path(box, spp=32, seed=2)
+    film, stats = driver.path_film(box, spp=32, seed=2)
     assert np.all(np.asarray(film.samples) == 32) and stats["spp"] == 32 and stats["paths"] == 32 * 256
     # variance of the image mean: Σ over the 768 pixel channels of (sample variance / 32) / 768²
     var = lambda f: float(np.asarray(film_ops.sample_variance(f)).sum()) / 32 / 768 ** 2
-    assert abs(float(z_scores(tiled.mean(), var(film), whole.mean(), var(whole_film)))) < 4
+    mean = lambda f: float(np.asarray(f.mean).mean())
+    assert abs(float(z_scores(mean(film), var(film), mean(whole_film), var(whole_film)))) < 4
 
 
 def test_stopped_path_render_keeps_the_completed_launches(box, monkeypatch):
@@ -62,12 +63,13 @@ def test_stopped_path_render_keeps_the_completed_launches(box, monkeypatch):
     sample per pixel, tile 2 none, and the stats say so."""
     monkeypatch.setattr(driver, "MAX_PATHS_PER_LAUNCH", 100)
     stop, _ = stop_after(monkeypatch, 2)
-    image, stats, film = driver.render_path(box, spp=1000, stop=stop)
+    film, stats = driver.path_film(box, spp=1000, stop=stop)
     samples = np.asarray(film.samples)
     assert np.all(samples[:200] == 1) and np.all(samples[200:] == 0)
     assert stats["partial"] and stats["partial_reason"] == "SIGINT" and stats["spp"] == 0
     assert stats["paths"] == 200 and stats["spp_requested"] == 1000
-    assert np.all(np.isfinite(image)) and image.reshape(-1, 3)[:200].mean() > 0
+    mean = np.asarray(film.mean)
+    assert np.all(np.isfinite(mean)) and mean[:, :200].mean() > 0
 
 
 def test_stop_before_the_first_launch_is_nothing_rendered(box):

@@ -55,6 +55,7 @@ from ..render.camera import generate_rays
 from ..render.driver import MAX_PATHS_PER_LAUNCH, NEE_MODES, path_settings, run_stats, sample_budget
 from ..render.path import PathSettings, trace
 from ..render.progress import Progress
+from ..render.result import RenderResult
 from . import alpha, combine, refine, schedule, sdtree, splat
 from .mixture import make_guide
 from .parameters import REFERENCE_NAMES, GuidingParameters
@@ -66,13 +67,6 @@ KICKSTART_SPP = 128
 MAX_LEARNING_PATHS = 1 << 17
 UNBOUNDED_RECORDED_VERTICES = 16
 REDUCTIONS = ("sum", "gather")   # how a mesh's devices pool their records (`_train_on_devices`)
-
-
-class GuidedRender(NamedTuple):
-    image: np.ndarray      # [H, W, 3] combined image
-    variance: np.ndarray   # [H, W, 3] its estimated variance per pixel and channel
-    stats: dict
-    tree: sdtree.SDTree    # the SD-tree after the last build
 
 
 def selection_probabilities(tree, params: GuidingParameters):
@@ -251,7 +245,7 @@ class _Estimate(NamedTuple):
 def _iteration_estimates(film):
     """An iteration's `_Estimate`: pixel estimates, their variance (sample variance / N),
     the samples per pixel and its variance estimate σ² (`combine.iteration_variance`)."""
-    return _Estimate(film_ops.mean(film), film_ops.sample_variance(film) / jnp.maximum(film.samples, 1),
+    return _Estimate(film_ops.mean(film), film_ops.variance_of_mean(film),
                      film.samples, combine.iteration_variance(film))
 
 
@@ -599,7 +593,7 @@ def _automatic_stop(run: _Run, state: GuidingState, k: int):
             state.plan = state.plan[:k] + [left]
 
 
-def _finish(run: _Run, state: GuidingState) -> GuidedRender:
+def _finish(run: _Run, state: GuidingState) -> RenderResult:
     """The kept iterations combined (by inverse variance when the render was cut short,
     whatever the mode), and the render's stats."""
     if not state.kept:
@@ -620,12 +614,13 @@ def _finish(run: _Run, state: GuidingState) -> GuidedRender:
                  iterations=state.iterations,
                  parameters={name: getattr(params, field) for name, field in REFERENCE_NAMES.items()})
     as_image = lambda a: np.nan_to_num(np.asarray(film_ops.to_image(a, scene.width, scene.height)), posinf=0.0)
-    return GuidedRender(image=as_image(image), variance=as_image(variance), stats=stats, tree=state.tree)
+    return RenderResult(image=as_image(image), variance=as_image(variance), stats=stats, tree=state.tree,
+                        alpha=np.asarray(selection_probabilities(state.tree, params)))
 
 
 def render_ppg(scene, params: GuidingParameters, spp=None, seconds=None, nee="never", seed=0,
                progress=None, tree_config=None, stop=None, devices=None, reduction="sum"):
-    """Render with the guided integrator (see `GuidedRender` for what it returns).
+    """Render with the guided integrator: a `RenderResult` with its SD-tree and α.
 
     When ``stop`` (an `interrupt.Stop`) is set, or a time budget runs out before the final
     iteration, the render ends with what it has: the completed iterations and the running

@@ -26,6 +26,7 @@ from . import tiles as tile_ops
 from .camera import generate_rays
 from .path import PathSettings, trace
 from .progress import Progress
+from .result import RenderResult
 
 MAX_PATHS_PER_LAUNCH = 1 << 18
 NEE_MODES = ("never", "always", "kickstart")
@@ -197,8 +198,8 @@ def device_name() -> str:
 
 
 def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=None, stop=None,
-                devices=None):
-    """Render with the ``path`` integrator. Returns ``(image [H, W, 3] float32, stats, film)``.
+                devices=None) -> RenderResult:
+    """Render with the ``path`` integrator (a `RenderResult` without tree and α).
 
     Exactly one of ``spp`` (samples per pixel) and ``seconds`` (a time budget) is used;
     with neither, the scene's sampler ``sample_count``. When ``stop`` (an
@@ -206,6 +207,16 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     ``devices``: local devices per process (default: all; `jaxppg.render.devices`); the
     image traces the same paths on any number of them.
     """
+    film, stats = path_film(scene, spp, seconds, nee, seed, progress, stop, devices)
+    film = film_ops.Film(*map(mesh_ops.fetch, film))
+    as_image = lambda pixels: np.asarray(film_ops.to_image(pixels, scene.width, scene.height))
+    return RenderResult(as_image(film.mean), as_image(film_ops.variance_of_mean(film)), stats)
+
+
+def path_film(scene, spp=None, seconds=None, nee="always", seed=0, progress=None, stop=None,
+              devices=None):
+    """`render_path`'s film (per-pixel sample counts and moments, `jaxppg.render.film`) and
+    stats."""
     stop = stop if stop is not None else interrupt.Stop()
     settings = path_settings(scene, nee)
     spp = sample_budget(scene, spp, seconds)
@@ -249,6 +260,5 @@ def render_path(scene, spp=None, seconds=None, nee="always", seed=0, progress=No
     samples = mesh_ops.fetch(film.samples)
     stats = run_stats(scene, "path", settings, samples, spp, cut, compile_seconds,
                       render_seconds, nee, seed, int(sum(int(mesh_ops.fetch(r)) for r in rays)), mesh)
-    image = film_ops.to_image(mesh_ops.fetch(film.mean), width, height)
     stats["rejected_samples"] = int(mesh_ops.fetch(film.rejected))
-    return image, stats, film
+    return film, stats

@@ -84,6 +84,11 @@ def sample_variance(film: Film):
     return jnp.where(n > 1, jnp.maximum(film.m2, 0.0) / jnp.maximum(n - 1.0, 1.0), 0.0)
 
 
+def variance_of_mean(film: Film):
+    """The variance ``[3, P]`` of each pixel's mean: its per-sample variance over its count."""
+    return sample_variance(film) / jnp.maximum(film.samples, 1)
+
+
 def to_image(pixels, width: int, height: int):
     """``[3, P]`` → ``[H, W, 3]``."""
     return pixels.reshape(3, height, width).transpose(1, 2, 0)
