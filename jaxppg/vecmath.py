@@ -32,6 +32,13 @@ def cross(a, b):
                       a[0] * b[1] - a[1] * b[0]])
 
 
+def divide_where(ok, a, b, otherwise=0.0):
+    """``a / b`` where ``ok``, ``otherwise`` elsewhere. Outside ``ok`` the division sees
+    b = 1, so a zero (or non-finite) ``b`` there puts no NaN or Inf into the value or its
+    gradient; ``ok`` must exclude b = 0."""
+    return jnp.where(ok, a / jnp.where(ok, b, 1.0), otherwise)
+
+
 def normalize(v):
     """``v / |v|``; a zero vector stays zero instead of becoming NaN."""
     n2 = dot(v, v)

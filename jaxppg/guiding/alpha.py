@@ -102,7 +102,7 @@ def objective(theta, samples: SelectionSamples, loss: str):
     total = jax.ops.segment_sum(per_record, samples.leaf, num_segments=num_leaves)
     weight = leaf_weights(samples, num_leaves)
     trained = weight > 0
-    averaged = jnp.where(trained, total / jnp.where(trained, weight, 1.0), 0.0)
+    averaged = vecmath.divide_where(trained, total, weight)
     return jnp.sum(averaged + jnp.where(trained, 0.5 * L2_WEIGHT * theta * theta, 0.0))
 
 

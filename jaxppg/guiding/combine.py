@@ -56,11 +56,11 @@ def combination_weights(spp, variance, mode: str):
         raise ValueError(f"sampleCombination '{mode}': choose one of {', '.join(COMBINATIONS)}")
     kept = (jnp.arange(k) >= k - INVERSEVAR_ITERATIONS).reshape(column)
     known = kept & (variance > 0) & jnp.isfinite(variance)
-    precision = jnp.where(known, spp / jnp.where(known, variance, 1.0), 0.0)
+    precision = vecmath.divide_where(known, spp, variance)
     # no iteration with a usable σ² (a noise-free scene): weight the kept ones by N_i
     precision = jnp.where(jnp.any(known), precision, jnp.where(kept, spp, 0.0))
     total = jnp.sum(precision, axis=0)
-    return jnp.where(total > 0, precision / jnp.where(total > 0, total, 1.0), last)
+    return vecmath.divide_where(total > 0, precision, total, last)
 
 
 @partial(jax.jit, static_argnames="mode")

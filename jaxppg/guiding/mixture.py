@@ -96,7 +96,7 @@ def sample(guide: Guide, g, leaf, frame, wi, u_select, u_lobe, u_dir, u_guide) -
     # that leaves below the surface) is a failed sample of weight 0: p_bsdf counts only the
     # draws that succeed, so weighting the direction by f·cos / p_final would count it twice
     ok = (p_mix > 0) & (use_guide | (bs.pdf > 0))
-    weight = jnp.where(ok, f_cos / jnp.where(ok, p_mix, 1.0), 0.0)
+    weight = vecmath.divide_where(ok, f_cos, p_mix)
     delta = bs.delta & ~use_guide
     mixed = guided & ~delta            # a mixture sample; else the BSDF's alone
     scale = jnp.where(guided, a, 1.0)  # a guided vertex chose the BSDF with probability α

@@ -46,12 +46,12 @@ def training_data(rec: VertexRecords, record_weight) -> Training:
         later = jnp.take_along_axis(after[i], rec.path[i][None, :], axis=1)   # into the row's lanes
         throughput = rec.throughput[:, i]
         per_channel = rec.valid[i] & (throughput * rec.pdf[i] > MIN_THROUGHPUT_PDF)
-        local = jnp.where(per_channel, later / jnp.where(per_channel, throughput, 1.0), 0.0)
+        local = vecmath.divide_where(per_channel, later, throughput)
         radiance.append(vecmath.mean3(local))
         product.append(vecmath.mean3(local * rec.f_cos[:, i]))
     radiance, product = jnp.stack(radiance), jnp.stack(product)
     has_pdf = rec.valid & (rec.pdf > 0)
-    irradiance = jnp.where(has_pdf, radiance / jnp.where(has_pdf, rec.pdf, 1.0), 0.0)
+    irradiance = vecmath.divide_where(has_pdf, radiance, rec.pdf)
     ok = has_pdf & jnp.isfinite(irradiance) & jnp.isfinite(radiance)
     selection = SelectionSamples(leaf=_flat(rec.leaf), weight=_flat(jnp.where(ok, record_weight, 0.0)),
                                  product=_flat(jnp.where(ok, product, 0.0)), sample_pdf=_flat(rec.pdf),

@@ -258,7 +258,7 @@ class SamplingTables(NamedTuple):
 def _inverse_total(sums):
     """1 / Σ s of quadrant sums ``[N, 4]`` (0 where they are all 0)."""
     total = sums[:, 0] + sums[:, 1] + sums[:, 2] + sums[:, 3]
-    return jnp.where(total > 0, 1.0 / jnp.where(total > 0, total, 1.0), 0.0)
+    return vecmath.divide_where(total > 0, 1.0, total)
 
 
 def _root_norm(pool, root):

@@ -28,7 +28,7 @@ from jaxppg.render import conductors, fresnel, microfacet, principled, warp
 from jaxppg.render.plugin_values import real as _float, rgb as _rgb
 from jaxppg.render.texture import Texture
 from jaxppg.backend import once, take
-from jaxppg.vecmath import dot
+from jaxppg.vecmath import divide_where, dot
 
 (DIFFUSE, CONDUCTOR, ROUGHCONDUCTOR, DIELECTRIC, ROUGHDIELECTRIC, PLASTIC, ROUGHPLASTIC,
  THINDIELECTRIC, PRINCIPLED) = range(9)
@@ -532,7 +532,7 @@ def _specular_probability(g, cos_i):
     w = _coating_at(g, 0)
     spec = (1.0 - t_i) * w
     total = spec + t_i * (1.0 - w)
-    return jnp.where(total > 0.0, spec / jnp.where(total > 0.0, total, 1.0), 0.0), t_i
+    return divide_where(total > 0.0, spec, total), t_i
 
 
 def _base_lobe(g, cos_i, cos_o):

@@ -187,7 +187,7 @@ def _linear(v0, v1, u):
     ``interval_to_linear``: uniform where they differ by at most 10⁻⁴ of their sum)."""
     sloped = jnp.abs(v0 - v1) > 1e-4 * (v0 + v1)
     root = jnp.sqrt(jnp.maximum((1 - u) * v0 * v0 + u * v1 * v1, 0.0))
-    return jnp.where(sloped, (v0 - root) / jnp.where(sloped, v0 - v1, 1.0), u)
+    return vecmath.divide_where(sloped, v0 - root, v0 - v1, u)
 
 
 def sample(env: EnvMap, u):

@@ -20,7 +20,7 @@ from jax.scipy.special import erf, erfinv
 
 from jaxppg.render import fresnel
 from jaxppg.backend import sincos_2pi
-from jaxppg.vecmath import dot
+from jaxppg.vecmath import divide_where, dot
 
 INV_SQRT_PI = 0.5641895835477563
 
@@ -88,8 +88,8 @@ def _beckmann_visible_11(s, u):
     The other slope is Gaussian, ỹ = erfinv(2u₁ − 1). The normal is (−x̃, −ỹ, 1) turned by φ.
     """
     sin_t = jnp.sqrt(s[0] * s[0] + s[1] * s[1])
-    cos_phi = jnp.where(sin_t > 0.0, s[0] / jnp.where(sin_t > 0.0, sin_t, 1.0), 1.0)
-    sin_phi = jnp.where(sin_t > 0.0, s[1] / jnp.where(sin_t > 0.0, sin_t, 1.0), 0.0)
+    cos_phi = divide_where(sin_t > 0.0, s[0], sin_t, 1.0)
+    sin_phi = divide_where(sin_t > 0.0, s[1], sin_t)
     tan_t = sin_t / jnp.maximum(s[2], 1e-7)
     cot_t = s[2] / jnp.maximum(sin_t, 1e-30)
     u0, u1 = (jnp.clip(c, 1e-6, 1.0 - 1e-6) for c in u)
@@ -128,8 +128,8 @@ def _ggx_visible_disk_11(s, u):
     h = (1 + cos θ)/2, lifted to the hemisphere about s (z = √(1 − x² − y²)) along the axes
     (0, −1, 0), (−cos θ, 0, sin θ), s of s's azimuthal frame, then turned by that azimuth."""
     sin_t = jnp.sqrt(s[0] * s[0] + s[1] * s[1])
-    cos_phi = jnp.where(sin_t > 0.0, s[0] / jnp.where(sin_t > 0.0, sin_t, 1.0), 1.0)
-    sin_phi = jnp.where(sin_t > 0.0, s[1] / jnp.where(sin_t > 0.0, sin_t, 1.0), 0.0)
+    cos_phi = divide_where(sin_t > 0.0, s[0], sin_t, 1.0)
+    sin_phi = divide_where(sin_t > 0.0, s[1], sin_t)
     cos_t = s[2]
     a, b = 2.0 * u[0] - 1.0, 2.0 * u[1] - 1.0
     first = jnp.abs(a) >= jnp.abs(b)

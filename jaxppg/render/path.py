@@ -97,7 +97,7 @@ def power_heuristic(pdf_a, pdf_b):
     """MIS weight pdf_a² / (pdf_a² + pdf_b²) (0 where pdf_a = 0)."""
     a2 = pdf_a * pdf_a
     denominator = a2 + pdf_b * pdf_b
-    return jnp.where(denominator > 0, a2 / jnp.where(denominator > 0, denominator, 1.0), 0.0)
+    return vecmath.divide_where(denominator > 0, a2, denominator)
 
 
 def _emission(lt, tris, s, d):
@@ -120,7 +120,7 @@ def _light_weight(light_pdf, bsdf_pdf, delta):
     """w_MIS / p_light of a light sample: the power heuristic against the direction's
     sampling density ``bsdf_pdf``, or 1 for a ``delta`` light, which no sampled direction
     reaches (0 where ``light_pdf`` is 0), one number per lane."""
-    inv_pdf = jnp.where(light_pdf > 0, 1.0 / jnp.where(light_pdf > 0, light_pdf, 1.0), 0.0)
+    inv_pdf = vecmath.divide_where(light_pdf > 0, 1.0, light_pdf)
     return jnp.where(delta, 1.0, power_heuristic(light_pdf, bsdf_pdf)) * inv_pdf
 
 

@@ -42,7 +42,7 @@ import numpy as np
 from jaxppg.render import fresnel, microfacet, warp
 from jaxppg.render.plugin_values import real, rgb
 from jaxppg.backend import once, sincos_2pi
-from jaxppg.vecmath import dot
+from jaxppg.vecmath import divide_where, dot
 
 PLUGIN = "principled"
 
@@ -177,7 +177,7 @@ def _schlick(r0, cos, eta):
 def _tint(base):
     """``[3, N]`` base_color / luminance(base_color), 1 where that luminance is 0."""
     lum = sum(w * c for w, c in zip(LUMINANCE, base))
-    return jnp.where(lum > 0.0, base / jnp.where(lum > 0.0, lum, 1.0), 1.0)
+    return divide_where(lum > 0.0, base, lum, 1.0)
 
 
 def _principled_fresnel(p, f_dielectric, cos, front, w_bsdf):
@@ -269,7 +269,7 @@ def _lobe_probabilities(p, f_dielectric, front):
                          jnp.where(front, rate * w_bsdf, 1.0) * (1.0 - f_dielectric), 0.0)
     reflect = jnp.where(front, rate * (1.0 - w_bsdf * (1.0 - f_dielectric)), f_dielectric)
     total = diffuse + clearcoat + transmit + reflect
-    inv = jnp.where(total > 0.0, 1.0 / jnp.where(total > 0.0, total, 1.0), 0.0)
+    inv = divide_where(total > 0.0, 1.0, total)
     return diffuse * inv, clearcoat * inv, transmit * inv, reflect * inv
 
 
