@@ -111,7 +111,7 @@ def guided_run(scene, params, spp, seed=0, on_batch=None, learn_alpha=True, rate
     width, height = scene.width, scene.height
     plan = schedule.passes_per_iteration(spp, 1)
     batch = max(plan)
-    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
+    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config, alpha.new_leaf_state(config.spatial_capacity))
     root = jax.random.key(seed)
     out = []
     for k, passes in enumerate(plan):

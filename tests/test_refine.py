@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxppg.guiding import directions, inspect, sdtree, splat
+from jaxppg.guiding import alpha, directions, inspect, sdtree, splat
 from jaxppg.guiding.refine import build, rebuild_dtrees, refine, split_leaves, split_threshold
 from test_sdtree import TEST_CONFIG, install, leaf_cells
 
 
 def fresh():
-    return sdtree.new(np.zeros(3), np.ones(3), TEST_CONFIG)
+    return sdtree.new(np.zeros(3), np.ones(3), TEST_CONFIG, alpha.new_leaf_state(TEST_CONFIG.spatial_capacity))
 
 
 def leaf_ids(tree):

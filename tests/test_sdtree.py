@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from jaxppg.guiding import directions, inspect, refine, sdtree
+from jaxppg.guiding import alpha, directions, inspect, refine, sdtree
 from jaxppg.guiding.sdtree import DTreePool, SDTreeConfig
 
 
@@ -122,7 +122,8 @@ TEST_CONFIG = SDTreeConfig(63, 2 ** 13)     # one shape for all tests: compiled 
 
 
 def one_leaf_tree():
-    return sdtree.new(np.zeros(3), np.ones(3), TEST_CONFIG)
+    """A one-leaf tree with the guided integrator's payload (θ = 0 and Adam's state)."""
+    return sdtree.new(np.zeros(3), np.ones(3), TEST_CONFIG, alpha.new_leaf_state(TEST_CONFIG.spatial_capacity))
 
 
 def sphere(n, seed):

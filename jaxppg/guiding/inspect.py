@@ -4,8 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import JaxppgError
+from . import alpha
 from .directions import from_square
-from .sdtree import DTreePool, SDTree, default_payload, pdf
+from .sdtree import DTreePool, SDTree, pdf
 
 _POOL_FIELDS = DTreePool._fields
 _TREE_FIELDS = tuple(f for f in SDTree._fields if f not in ("sampling", "building", "payload"))
@@ -36,7 +37,7 @@ def load(path, payload_like=None):
         leaves = [jnp.asarray(z[f"payload.{i}"])
                   for i in range(sum(k.startswith("payload.") for k in z.files))]
     s_cap = fields["s_child"].shape[0]
-    like = default_payload(1) if payload_like is None else payload_like
+    like = alpha.new_leaf_state(1) if payload_like is None else payload_like
     treedef = jax.tree.structure(like)
     if treedef.num_leaves != len(leaves):
         raise JaxppgError(f"{path}: payload has {len(leaves)} arrays, the given structure "

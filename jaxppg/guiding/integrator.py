@@ -69,6 +69,12 @@ UNBOUNDED_RECORDED_VERTICES = 16
 REDUCTIONS = ("sum", "gather")   # how a mesh's devices pool their records (`_train_on_devices`)
 
 
+def _new_tree(scene, config: sdtree.SDTreeConfig):
+    """The SD-tree of a render's first iteration, its payload the α learner's state (θ = 0)."""
+    return sdtree.new(scene.bbox_min, scene.bbox_max, config,
+                      alpha.new_leaf_state(int(config.spatial_capacity)))
+
+
 def selection_probabilities(tree, params: GuidingParameters):
     """α per spatial node: sigmoid(θ), or the fixed `bsdfSamplingFraction` when not learned."""
     theta = tree.payload.theta
@@ -466,10 +472,10 @@ def _start(scene, params: GuidingParameters, spp, seconds, nee, seed, progress, 
     tiles = {True: tile_ops.tiles_for(num_pixels, m, MAX_LEARNING_PATHS),
              False: tile_ops.tiles_for(num_pixels, m, MAX_PATHS_PER_LAUNCH)}
     tree_bytes = sum(a.size * a.dtype.itemsize for a in jax.tree.leaves(
-        jax.eval_shape(lambda: sdtree.new(scene.bbox_min, scene.bbox_max, config))))
+        jax.eval_shape(lambda: _new_tree(scene, config))))
     memory.check_fits(scene, memory.guided_bytes(num_pixels, MAX_PATHS_PER_LAUNCH, tree_bytes,
                                                  combine.INVERSEVAR_ITERATIONS))
-    tree = sdtree.new(scene.bbox_min, scene.bbox_max, config)
+    tree = _new_tree(scene, config)
     mesh = mesh_ops.mesh(devices)
     if reduction not in REDUCTIONS:
         raise JaxppgError(f"reduction {reduction!r}: choose one of {', '.join(REDUCTIONS)}")

@@ -32,9 +32,9 @@ probability s_q / Σ s at each level (its uniform against two of the node's thre
 `SamplingTables`), then places the point uniformly in the leaf quadrant reached (docs/algorithm.md §2.4); the uniforms are a counter-based hash stream seeded by ``u[2, N]``
 (one per level, two for the placement), so that the descent carries nothing but the node.
 
-Payload. ``payload`` is any pytree of arrays with leading dimension S (by default
-:class:`~jaxppg.guiding.alpha.LeafState`: θ = 0 and fresh Adam state); a spatial split
-copies the parent's rows into both children.
+Payload. ``payload`` is any pytree of arrays with leading dimension S (none by default; the
+guided integrator's is :class:`~jaxppg.guiding.alpha.LeafState`, θ and Adam's state); a
+spatial split copies the parent's rows into both children.
 
 Capacities are the arrays' shapes, so every function derives them statically under jit.
 """
@@ -46,7 +46,6 @@ import numpy as np
 
 from .. import backend, vecmath
 from ..errors import JaxppgError
-from . import alpha
 from .directions import INV_FOUR_PI, ONE_MINUS, from_square, to_square
 
 MAX_DIR_DEPTH = 20
@@ -106,12 +105,7 @@ def empty_pool(capacity):
                      corner=jnp.zeros((2, capacity), jnp.float32), count=jnp.int32(1))
 
 
-def default_payload(spatial_capacity):
-    """The α learner's state (θ and Adam) for ``spatial_capacity`` nodes."""
-    return alpha.new_leaf_state(spatial_capacity)
-
-
-def new(bbox_min, bbox_max, config=SDTreeConfig(), payload=None):
+def new(bbox_min, bbox_max, config=SDTreeConfig(), payload=()):
     """An SD-tree with one spatial leaf whose D-trees are single empty roots.
 
     The cube is anchored at ``bbox_min`` with side max(bbox_max - bbox_min) (1 if the box is
@@ -129,7 +123,6 @@ def new(bbox_min, bbox_max, config=SDTreeConfig(), payload=None):
         raise JaxppgError(f"SD-tree bounding box must be finite with max >= min, got {lo}, {hi}")
     size = float(np.max(hi - lo))
     size = size if size > 0 else 1.0
-    payload = default_payload(s_cap) if payload is None else payload
     _check_payload(payload, s_cap)
     zeros_i = jnp.zeros((s_cap,), jnp.int32)
     return SDTree(cube_lo=jnp.asarray(lo, jnp.float32), cube_size=jnp.float32(size),
