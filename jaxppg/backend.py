@@ -1,6 +1,7 @@
 """The choices made for one XLA backend, in one place: each is a function the algorithm calls
-(`once`, `take`, `running_count`, `sincos_2pi`, `atan2`) with the plain JAX operation as its
-meaning, and on the CPU backend the form that XLA's CPU code generation rewards there.
+(`once`, `take`, `running_count`, `search_sorted`, `sincos_2pi`, `atan2`, `hit_record`) with
+the plain JAX operation as its meaning, and on the CPU backend the form that XLA's CPU code
+generation rewards there; and the chunk sizes (`TRACE_CHUNK`, `SPLAT_CHUNK`).
 
 On the CPU (the measurements are in docs/performance.md):
 - `once`: a fusion barrier (a conditional that is always true): XLA on CPU fuses a producer
@@ -9,13 +10,19 @@ On the CPU (the measurements are in docs/performance.md):
   columns leave strided layouts);
 - `running_count`: a prefix count by popcounts of 32-lane words (``cumsum`` lowers to a
   costly reduce-window);
-- `sincos_2pi`, `atan2`: polynomials (XLA's CPU sin, cos and atan2 cost 4–30 ns).
+- `search_sorted`: a short cdf searched by comparing with every entry in one fused pass (a
+  binary search is a loop of gathers);
+- `sincos_2pi`, `atan2`: polynomials (XLA's CPU sin, cos and atan2 cost 4–30 ns);
+- `hit_record`: a ray's closest hit ``(t, prim)`` carried through traversal as one complex64
+  (with two carried arrays XLA CPU fuses the triangle test into both consumers and computes
+  it twice).
 
 Elsewhere (GPU, TPU) each is the plain operation (``once`` the identity: a conditional there
 may cost a device-to-host sync per call), until a measurement on that backend says
 otherwise. ``JAXPPG_PLAIN`` (a comma-separated list of these names, or ``all``) turns
 choices off on the CPU too, read when a program is traced: the tests compare the two forms.
-The scheduling choices (`once`, `take`, `running_count`) give the same numbers either way;
+The scheduling choices (`once`, `take`, `running_count`, `search_sorted`, `hit_record`) give
+the same numbers either way;
 the polynomials differ from XLA's functions in the last bits.
 """
 import os
@@ -25,7 +32,13 @@ import jax.numpy as jnp
 
 from .errors import JaxppgError
 
-CHOICES = ("once", "take", "running_count", "sincos_2pi", "atan2")
+CHOICES = ("once", "take", "running_count", "search_sorted", "sincos_2pi", "atan2", "hit_record")
+
+# Sizes chosen on the CPU (docs/performance.md) and used on every backend until a measurement
+# there says otherwise: lanes per traced chunk of a compacted wavefront (a chunk's arrays stay
+# in a core's cache) and records per chunk of a splat.
+TRACE_CHUNK = 1 << 14
+SPLAT_CHUNK = 1 << 16
 
 
 def plain(choice: str) -> bool:
@@ -72,6 +85,37 @@ def atan2(y, x):
     if plain("atan2"):
         return jnp.arctan2(y, x)
     return _atan2_polynomial(y, x)
+
+
+COMPARE_ALL = 32   # cdfs up to this long are searched by comparing with every entry
+
+
+def search_sorted(cdf, u):
+    """Index of the first entry of the inclusive cdf ``[K]`` above each ``u``, clamped to
+    [0, K): ``searchsorted(cdf, u, side="right")``, on the CPU by all K comparisons at once
+    when K ≤ `COMPARE_ALL`."""
+    short = cdf.shape[0] <= COMPARE_ALL and not plain("search_sorted")
+    index = jnp.searchsorted(cdf, u, side="right", method="compare_all" if short else "scan")
+    return jnp.clip(index, 0, cdf.shape[0] - 1)
+
+
+def hit_record(t, prim):
+    """A ray's closest hit so far, ``t`` and ``prim`` (int32, below 2^24), as one value for a
+    loop to carry: the pair, or on the CPU one complex64 ``t + i prim``. `hit_t` and
+    `hit_fields` read either form; `jax.tree.map` selects and indexes both."""
+    if plain("hit_record"):
+        return t, prim
+    return jax.lax.complex(t, prim.astype(jnp.float32))
+
+
+def hit_t(record):
+    """The distance ``t`` of a `hit_record`."""
+    return record[0] if isinstance(record, tuple) else jnp.real(record)
+
+
+def hit_fields(record):
+    """``(t, prim)`` of a `hit_record`."""
+    return record if isinstance(record, tuple) else (jnp.real(record), jnp.imag(record).astype(jnp.int32))
 
 
 SELECT_MAX = 8   # tables up to this long are read by selects, not gathers

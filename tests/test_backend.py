@@ -15,10 +15,10 @@ from jaxppg.render.driver import render_path
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
-def _render(monkeypatch, plain, integrator):
+def _render(monkeypatch, plain, integrator, name):
     monkeypatch.setenv("JAXPPG_PLAIN", plain)
     jax.clear_caches()          # the choices are read when a program is traced
-    scene = jaxppg.load_scene(SCENES / "cornell-box.xml", res="16")
+    scene = jaxppg.load_scene(SCENES / f"{name}.xml", res="16", accel="bvh")
     if integrator == "path":
         return render_path(scene, spp=4, seed=3)[0]
     from jaxppg.guiding import parameters
@@ -26,11 +26,15 @@ def _render(monkeypatch, plain, integrator):
     return render_ppg(scene, parameters.resolve("improved"), spp=8, seed=3).image
 
 
-@pytest.mark.parametrize("integrator", ["path", pytest.param("ppg", marks=pytest.mark.slow)])
-def test_the_cpu_choices_change_no_result(monkeypatch, integrator):
-    tuned = _render(monkeypatch, "", integrator)
-    scheduling = _render(monkeypatch, "once,take,running_count", integrator)
-    plain = _render(monkeypatch, "all", integrator)
+@pytest.mark.parametrize("integrator,name", [
+    ("path", "cornell-box"), ("path", "material-spheres"),
+    pytest.param("ppg", "cornell-box", marks=pytest.mark.slow)])
+def test_the_cpu_choices_change_no_result(monkeypatch, integrator, name):
+    """The Cornell box's 36 triangles are tested one by one, the material spheres' 5778 by
+    BVH traversal: both carry `backend.hit_record`s."""
+    tuned = _render(monkeypatch, "", integrator, name)
+    scheduling = _render(monkeypatch, "once,take,running_count,hit_record", integrator, name)
+    plain = _render(monkeypatch, "all", integrator, name)
     jax.clear_caches()
     assert tuned.max() > 0
     np.testing.assert_array_equal(scheduling, tuned)

@@ -6,14 +6,14 @@ import pytest
 
 import jaxppg
 from estimates import agreement, load
-from jaxppg import vecmath
+from jaxppg import backend, vecmath
 from jaxppg.errors import JaxppgError
 from jaxppg.guiding import parameters, schedule
 from jaxppg.guiding.integrator import _trace_guided, render_ppg
 from jaxppg.render import film as film_ops
 from jaxppg.render.camera import generate_rays
 from jaxppg.render.driver import path_settings
-from jaxppg.render.path import CHUNK, trace
+from jaxppg.render.path import trace
 from mitsuba_reference import AGREEMENT_DEFAULTS, mitsuba_render
 
 SCENES = jaxppg.api.BUNDLED_SCENES
@@ -66,7 +66,7 @@ def test_presets_and_reference_names():
 def test_a_wavefront_of_the_first_live_paths_gives_them_the_full_batchs_radiance():
     """The final iteration's last batch traces only its first ``count`` passes (``live``
     paths): they get exactly what the full batch gives them (each path's random numbers
-    are keyed by its index, also when compacted: N > CHUNK), the rest 0, and the film
+    are keyed by its index, also when compacted: N > backend.TRACE_CHUNK), the rest 0, and the film
     counts ``count`` samples per pixel."""
     scene = jaxppg.load_scene(SCENES / "cornell-box.xml", res="16")
     params = parameters.resolve("improved")
@@ -74,7 +74,7 @@ def test_a_wavefront_of_the_first_live_paths_gives_them_the_full_batchs_radiance
     settings = path_settings(scene, "always")
     passes, count = 160, 97
     n = passes * 16 * 16
-    assert n > CHUNK
+    assert n > backend.TRACE_CHUNK
     trace = jax.jit(lambda live: _trace_guided(scene.arrays, settings, params, 16, 16, passes, tree,
                                                jax.random.key(4), jnp.asarray(True),
                                                jnp.asarray(True), live))

@@ -94,7 +94,7 @@ def test_furnace_records_are_unbiased(tmp_path, nee, guided):
 def test_compacted_wavefront_keeps_every_paths_records(tmp_path, monkeypatch):
     """With paths moved between lanes after every bounce (compaction in chunks), each path's
     vertex records and their local radiance are those of the wavefront that never moves them."""
-    from jaxppg.render import path as path_module
+    from jaxppg import backend
 
     def per_path(rec):
         data = records.training_data(rec, 1.0)
@@ -108,7 +108,7 @@ def test_compacted_wavefront_keeps_every_paths_records(tmp_path, monkeypatch):
 
     args = dict(nee="always", guided=True, spp=8)
     whole = _furnace_records(tmp_path, **args, raw=True)
-    monkeypatch.setattr(path_module, "CHUNK", 512)          # 1536 paths: 3 chunks of lanes
+    monkeypatch.setattr(backend, "TRACE_CHUNK", 512)          # 1536 paths: 3 chunks of lanes
     compacted = _furnace_records(tmp_path, **args, raw=True)
     assert not np.array_equal(np.asarray(compacted.path), np.asarray(whole.path))   # it moved them
     key_w, values_w = per_path(whole)

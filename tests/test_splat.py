@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
+from jaxppg import backend
 from jaxppg.guiding import directions, sdtree, splat
 from jaxppg.guiding.refine import build, push_down, refine
 from test_sdtree import TEST_CONFIG, host_cell, install, leaf_cells, random_dtree
@@ -170,7 +171,7 @@ def test_records_split_over_many_chunks_splat_the_same(monkeypatch, trees, sf, d
     args = (jnp.asarray(x, jnp.float32), w, jnp.asarray(value, jnp.float32),
             jnp.asarray(weight, jnp.float32), jax.random.PRNGKey(0), sf, df)
     whole, rej = splat._record.__wrapped__(tree, *args)
-    monkeypatch.setattr(splat, "CHUNK", 128)
+    monkeypatch.setattr(backend, "SPLAT_CHUNK", 128)
     monkeypatch.setattr(splat, "WALK_LANES", 32)
     parts, rej_parts = splat._record.__wrapped__(tree, *args)
     assert int(rej) == int(rej_parts) == int(np.sum(weight < 0))

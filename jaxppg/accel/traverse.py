@@ -21,7 +21,7 @@ Two strategies, chosen when the accelerator is built (``Accel.method``, static):
 * ``"embree"``: Intel Embree on the host through a callback (:mod:`.embree`), which returns
   the winning triangle (or the occlusion flag).
 
-The JAX strategies carry only ``(t, prim)``, packed as one complex64 (:func:`_record`); barycentrics are
+The JAX strategies carry only ``(t, prim)`` (`backend.hit_record`); barycentrics are
 recomputed once for the winning triangle.
 Any-hit sets a ray's ``t`` to -1 at its first hit, which fails every further box and
 triangle test for it; a packet whose rays all hit is done. Hits require ``0 < t < tmax``;
@@ -79,19 +79,6 @@ class Hit(NamedTuple):
     b2: jnp.ndarray
 
 
-def _record(t, prim):
-    """Pack ``(t, prim)`` as one complex64 ``t + i prim`` (prim exact below 2^24).
-
-    One array means one output per fused loop step: with two carried arrays XLA CPU fuses
-    the whole triangle test into both consumers and computes it twice (measured ~1.8x).
-    """
-    return lax.complex(t, prim.astype(jnp.float32))
-
-
-def _unpack(rec):
-    return jnp.real(rec), jnp.imag(rec).astype(jnp.int32)
-
-
 def _brute(accel, o, d, rs, t, any_hit):
     """Loop over all triangles; returns the updated ``(t, prim)`` (any-hit: ``(t, None)``,
     ``t = -1`` where hit: a lone float carry fuses best).
@@ -107,17 +94,22 @@ def _brute(accel, o, d, rs, t, any_hit):
         m = [tris[i, k] for k in range(triangle.TEST_COLUMNS)]
         if any_hit:
             return jnp.where(triangle.intersect(m, o, d, rs, rec)[0], -1.0, rec)
-        hit, th, _, _ = triangle.intersect(m, o, d, rs, jnp.real(rec))
-        return jnp.where(hit, _record(th, jnp.full(th.shape, i)), rec)
+        hit, th, _, _ = triangle.intersect(m, o, d, rs, backend.hit_t(rec))
+        return _where(hit, backend.hit_record(th, jnp.full(th.shape, i)), rec)
 
     def body(j, rec):
         for u in range(unroll):
             rec = test(j * unroll + u, rec)
         return rec
 
-    rec = t if any_hit else _record(t, jnp.full(t.shape, -1, jnp.int32))
+    rec = t if any_hit else backend.hit_record(t, jnp.full(t.shape, -1, jnp.int32))
     rec = lax.fori_loop(0, steps, body, rec)
-    return (rec, None) if any_hit else _unpack(rec)
+    return (rec, None) if any_hit else backend.hit_fields(rec)
+
+
+def _where(mask, new, old):
+    """``new`` where ``mask``, else ``old``, for values and `backend.hit_record`s alike."""
+    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
 
 
 def _inverse(d):
@@ -129,7 +121,7 @@ def _inverse(d):
 def _step(accel, node, rays, rec, any_hit):
     """One traversal step of packets at row ``node [S]``: box test or triangle test.
 
-    ``rec [S, P]`` holds each ray's :func:`_record` of ``(t, prim)``."""
+    ``rec [S, P]`` holds each ray's `backend.hit_record` of ``(t, prim)``."""
     o, d, inv, rs = rays
     end = accel.rows.shape[0] // accel.layouts - 1      # the done row of each layout
     k = node
@@ -141,7 +133,7 @@ def _step(accel, node, rays, rec, any_hit):
     link = lax.bitcast_convert_type(row[:, 14], jnp.int32)
     prim = lax.bitcast_convert_type(row[:, 15], jnp.int32)
     leaf = prim >= 0
-    t = jnp.real(rec)
+    t = backend.hit_t(rec)
     t1 = [(col[a] - o[a]) * inv[a] for a in range(3)]
     t2 = [(col[3 + a] - o[a]) * inv[a] for a in range(3)]
     near = jnp.maximum(jnp.maximum(jnp.minimum(t1[0], t2[0]), jnp.minimum(t1[1], t2[1])),
@@ -156,9 +148,9 @@ def _step(accel, node, rays, rec, any_hit):
     # every step: ~5% of a step, 8% of an any-hit traversal).
     hit = hit & (leaf & (node >= 0))[:, None]
     th = jnp.full(th.shape, -1.0) if any_hit else th
-    rec = jnp.where(hit, _record(th, jnp.broadcast_to(prim[:, None], th.shape)), rec)
+    rec = _where(hit, backend.hit_record(th, jnp.broadcast_to(prim[:, None], th.shape)), rec)
     if any_hit:
-        node = jnp.where(jnp.all(jnp.real(rec) < 0, axis=1), end, node)
+        node = jnp.where(jnp.all(backend.hit_t(rec) < 0, axis=1), end, node)
     return node, rec
 
 
@@ -174,9 +166,10 @@ def _persistent(accel, rays, t0, any_hit):
     q, p = t0.shape
     end = accel.rows.shape[0] // accel.layouts - 1    # the done row
     s = min(q, max(64, q // accel.slot_div))
-    start = _record(t0, jnp.full(t0.shape, -1, jnp.int32))
+    start = backend.hit_record(t0, jnp.full(t0.shape, -1, jnp.int32))
     carry = (jnp.int32(s), jnp.arange(s, dtype=jnp.int32), jnp.zeros(s, jnp.int32),
-             tuple(x[..., :s, :] for x in rays), start[:s], jnp.zeros((q + 1, p), start.dtype))
+             tuple(x[..., :s, :] for x in rays), jax.tree.map(lambda a: a[:s], start),
+             jax.tree.map(lambda a: jnp.zeros((q + 1, p), a.dtype), start))
 
     def steps_then_refill(c):
         nxt, pid, node, slot, rec, out = c
@@ -184,18 +177,20 @@ def _persistent(accel, rays, t0, any_hit):
                                   lambda _, nr: _step(accel, nr[0], slot, nr[1], any_hit),
                                   (node, rec))
         done = node >= end
-        out = out.at[jnp.where(done, pid, q)].set(rec)     # row q collects the rest
+        row = jnp.where(done, pid, q)                      # row q collects the rest
+        out = jax.tree.map(lambda o, r: o.at[row].set(r), out, rec)
         new = nxt + jnp.cumsum(done.astype(jnp.int32)) - 1
         take = done & (new < q)
         src = jnp.minimum(new, q - 1)
         slot = tuple(jnp.where(take[:, None], x[..., src, :], y) for x, y in zip(rays, slot))
-        rec = jnp.where(take[:, None], start[src], rec)
+        rec = _where(take[:, None], jax.tree.map(lambda a: a[src], start), rec)
         pid = jnp.where(done, jnp.where(take, new, q), pid)
         node = jnp.where(take, 0, node)
         nxt = jnp.minimum(nxt + jnp.sum(done.astype(jnp.int32)), q)
         return nxt, pid, node, slot, rec, out
 
-    return _unpack(lax.while_loop(lambda c: jnp.any(c[1] < q), steps_then_refill, carry)[5][:q])
+    out = lax.while_loop(lambda c: jnp.any(c[1] < q), steps_then_refill, carry)[5]
+    return backend.hit_fields(jax.tree.map(lambda a: a[:q], out))
 
 
 def _bvh(accel, o, d, rs, t, any_hit):

@@ -36,10 +36,10 @@ climbs one level, and a step that reaches a leaf runs the directional filter for
 batch (masked), so ``box``/``box`` costs about the product. Each loop runs for the largest
 step count of its lanes, each step O(lanes) work; a footprint overlaps at most the nodes of
 its tree, so the walks always end.
-The valid records are packed once, those carrying energy first, and splatted ``CHUNK`` at a
-time, weight and energy together; a chunk (or a spatial walk step) without energy skips the
-directional filter, so records of paths that found no light cost a leaf lookup (none when
-the caller passes the leaves) and a weight scatter.
+The valid records are packed once, those carrying energy first, and splatted
+`backend.SPLAT_CHUNK` at a time, weight and energy together; a chunk (or a spatial walk step)
+without energy skips the directional filter, so records of paths that found no light cost a
+leaf lookup (none when the caller passes the leaves) and a weight scatter.
 
 Records with a non-finite position, direction, value, weight or energy, a negative value or a
 negative weight change nothing and are counted as rejected. A weight of exactly 0 marks an
@@ -59,7 +59,6 @@ from .directions import ONE_MINUS, to_square
 from .sdtree import MAX_DIR_DEPTH, leaf_grid, leaf_of, leaf_quadrant, to_cube
 
 FILTERS = ("nearest", "stochastic", "box")
-CHUNK = 1 << 16   # records per chunk of a splat
 WALK_LANES = 1 << 12  # directional box-filter walks run at once
 # lower-corner offsets of the four quadrants (u bit, v bit), in units of the quadrant side
 _QUADRANT_BITS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]], np.float32)
@@ -369,15 +368,15 @@ def _lanes(a, c, size):
 
 @partial(jax.jit, static_argnames=("spatial_filter", "directional_filter"))
 def _record(tree, x, w, value, weight, key, spatial_filter, directional_filter, leaf=None):
-    """The valid records are packed first and splatted CHUNK at a time (lanes of vertices
-    that do not exist cost nothing): a record's leaf, given or looked up, is looked up again
+    """The valid records are packed first and splatted `backend.SPLAT_CHUNK` at a time (lanes of
+    vertices that do not exist cost nothing): a record's leaf, given or looked up, is looked up again
     only after a jitter; then its weight and energy are recorded."""
     energy = value * weight
     finite = (jnp.all(jnp.isfinite(x), axis=0) & jnp.all(jnp.isfinite(w), axis=0)
               & jnp.isfinite(value) & jnp.isfinite(weight) & jnp.isfinite(energy))
     valid = finite & (weight > 0) & (value >= 0)
     rejected = jnp.sum(~valid & (weight != 0)).astype(jnp.int32)
-    size = min(CHUNK, valid.shape[0])
+    size = min(backend.SPLAT_CHUNK, valid.shape[0])
     # energy first: the chunks past them hold only weight and skip the directional filter;
     # each chunk gathers its own records (the lanes past the packed ones are never gathered)
     order, live = _packing(valid & (energy > 0), valid, size)

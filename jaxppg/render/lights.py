@@ -38,11 +38,6 @@ import numpy as np
 from .. import backend, vecmath
 from . import analytic, envmap, warp
 
-# up to this many emitter triangles (or delta lights) the selection compares against every
-# cdf entry at once
-COMPARE_ALL_EMITTERS = 32
-
-
 class DeltaLights(NamedTuple):
     """D point, spot and directional lights (D may be 0), chosen after the environment."""
     cdf: jnp.ndarray             # [D] inclusive cdf of their selection, starting at env_pmf
@@ -166,20 +161,13 @@ def make_lights(area, radiance, env_radiance, bbox_radius, delta_lights=(), env_
                   delta=_delta_tables(list(delta_lights), delta_pmf, env_pmf), env_map=env_table)
 
 
-def _search(cdf, u):
-    """Index of the first entry of the inclusive ``cdf`` above ``u``, clamped to the table."""
-    # few entries: all comparisons in one fused pass (the binary search is a loop of gathers)
-    method = "compare_all" if cdf.shape[0] <= COMPARE_ALL_EMITTERS else "scan"
-    return jnp.clip(jnp.searchsorted(cdf, u, side="right", method=method), 0, cdf.shape[0] - 1)
-
-
 def sample_emitter(lights: Lights, tris, p, u_select, u_point, shapes=None) -> EmitterSample:
     """Sample an emitter as seen from points ``p[3, N]`` (uniforms ``u_select[N]``, ``u_point[2, N]``):
     the environment where ``u_select < env_pmf``, then the delta lights up to ``tri_start``,
     then the emitting primitives: triangles, and the analytic ``shapes`` (`analytic.Analytic`,
     whose rows follow the triangles'), sampled by `analytic.sample_point`."""
     n = p.shape[1]
-    slot = _search(lights.cdf, u_select - lights.tri_start)
+    slot = backend.search_sorted(lights.cdf, u_select - lights.tri_start)
     # per lane from the emitter triangles' own rows (for a few emitters: selects, no gathers)
     emitter = lambda table: backend.take(backend.take(table, lights.tri), slot)
     # uniform point on the triangle: b1 = 1 - sqrt(u0), b2 = u1 sqrt(u0)
@@ -248,7 +236,7 @@ def _merge(chosen, a: EmitterSample, b: EmitterSample) -> EmitterSample:
 
 def _sample_delta(delta: DeltaLights, p, u_select) -> EmitterSample:
     """The delta light whose cdf interval holds ``u_select``, as seen from ``p [3, N]``."""
-    light = lambda table: backend.take(table, _search(delta.cdf, u_select))
+    light = lambda table: backend.take(table, backend.search_sorted(delta.cdf, u_select))
     to_light = light(delta.position) - p
     dist = jnp.sqrt(vecmath.dot(to_light, to_light))
     d_point = to_light / jnp.where(dist > 0, dist, 1.0)

@@ -39,7 +39,6 @@ from .geometry import closest_hit, occluded, offset_floor, shadow_ray, spawn, su
 # Longest path traced when max_depth = -1; Russian roulette ends paths long before
 # (survival ≤ 0.99 per bounce: 0.99^4096 ≈ 1e-18).
 UNBOUNDED_DEPTH = 4096
-CHUNK = 1 << 14   # lanes per traced chunk of a compacted batch (its arrays stay in cache)
 
 
 class PathSettings(NamedTuple):
@@ -306,7 +305,7 @@ def _lane_fields(state: _State):
 
 def _compacted_bounce(scene, settings, sampler, key, state: _State) -> _State:
     """One bounce of the live paths only: they are packed first, so it runs on the
-    ``⌈live / CHUNK⌉`` leading chunks of ``CHUNK`` lanes and skips the dead tail.
+    ``⌈live / C⌉`` leading chunks of C = `backend.TRACE_CHUNK` lanes and skips the dead tail.
 
     A loop over the chunks reads each from the (read-only) batch and writes the new chunk
     into fresh buffers, in place since they alias nothing (stacking the chunks as a ``scan``
@@ -314,26 +313,25 @@ def _compacted_bounce(scene, settings, sampler, key, state: _State) -> _State:
     records are carried too, through the ``cond`` that skips dead chunks: a live chunk writes
     its `vertices.BounceRecord` inside it, a dead one records nothing and costs nothing (a
     learning call's first iterations trace 1–4 passes in a batch sized for 8)."""
-    n = state.alive.shape[0]
-    count = n // CHUNK
+    n, size = state.alive.shape[0], backend.TRACE_CHUNK
+    count = n // size
     live = jnp.sum(state.alive, dtype=jnp.int32)
     fields = _lane_fields(state)
 
     def chunk(c, carry):
         tally, rec, new = carry
-        lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * CHUNK, CHUNK, axis=-1)
-                 for f in fields}
+        lanes = {f: jax.lax.dynamic_slice_in_dim(getattr(state, f), c * size, size, axis=-1) for f in fields}
         sub = state._replace(tally=tally, records=None, **lanes)
 
         def traced(sub, rec):
             out, bounce = _bounce(scene, settings, sampler, key, sub)
             if bounce is not None:
-                rec = vertices.add_bounce(rec, bounce, c * CHUNK)
+                rec = vertices.add_bounce(rec, bounce, c * size)
             return out.tally, rec, {f: getattr(out, f) for f in fields}
 
-        tally, rec, out = jax.lax.cond(c * CHUNK < live, traced,
+        tally, rec, out = jax.lax.cond(c * size < live, traced,
                                        lambda sub, rec: (sub.tally, rec, lanes), sub, rec)
-        new = {f: jax.lax.dynamic_update_slice_in_dim(new[f], out[f], c * CHUNK, axis=-1) for f in new}
+        new = {f: jax.lax.dynamic_update_slice_in_dim(new[f], out[f], c * size, axis=-1) for f in new}
         return tally, rec, new
 
     new = {f: jnp.zeros_like(getattr(state, f)) for f in fields}
@@ -370,7 +368,7 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     `Tally`, and (with ``settings.record_vertices > 0``) the vertex records. ``guide``: the
     direction sampler (`jaxppg.render.sampler`; default: the BSDF's).
 
-    For N > ``CHUNK`` the paths are compacted after every bounce and only the chunks holding
+    For N > `backend.TRACE_CHUNK` the paths are compacted after every bounce and only the chunks holding
     live paths are traced (`_compacted_bounce`); the records then have one lane per padded
     lane, row i in the lane order of bounce i (see `jaxppg.render.vertices`). With ``live``
     (may be traced) only the first ``live`` rays are traced; the others return 0. ``ids [N]``
@@ -382,8 +380,9 @@ def trace(scene, settings: PathSettings, key, origin, direction, guide=None, liv
     limit = UNBOUNDED_DEPTH if settings.max_depth < 0 else settings.max_depth
     keep = settings.record_vertices > 0
     sampler = BsdfSampler() if guide is None else guide
-    chunked = n > CHUNK
-    lanes = -(-n // CHUNK) * CHUNK if chunked else n
+    size = backend.TRACE_CHUNK
+    chunked = n > size
+    lanes = -(-n // size) * size if chunked else n
     pad = lanes - n                     # padding lanes start dead
     state = _State(depth=jnp.asarray(0, jnp.int32), origin=jnp.pad(origin, ((0, 0), (0, pad))),
                    direction=jnp.pad(direction, ((0, 0), (0, pad))),
