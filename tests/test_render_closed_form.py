@@ -41,7 +41,11 @@ def test_white_furnace(tmp_path, nee, max_depth):
     scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, max_depth=str(max_depth))
     spp = 64
     image, var, _ = render_with_variance(scene, spp, nee=nee, seed=3)
-    expected = furnace_radiance(max_depth)
+    assert_constant_image(image, var, furnace_radiance(max_depth))
+
+
+def assert_constant_image(image, var, expected):
+    """The image of per-pixel variances ``var`` agrees with the constant ``expected``."""
     assert np.all(np.isfinite(image))
     # the whole image's mean: one z-test with the pooled variance
     z_mean = z_scores(image.mean(), var.sum() / image.size ** 2, expected)
@@ -61,41 +65,6 @@ def test_hidden_emitters_let_camera_rays_through(tmp_path):
     scene = load(FURNACE.format(albedo=ALBEDO, le=LE), tmp_path, hide="true")
     image, _, _ = render_with_variance(scene, 4, nee="always", seed=3)
     assert not np.any(image)
-
-
-MASKED_PLANE = """<scene version="3.0.0">
-  <integrator type="path"><boolean name="hide_emitters" value="{hide}"/></integrator>
-  <sensor type="perspective">
-    <float name="fov" value="40"/>
-    <transform name="to_world"><lookat origin="0, 1, 0.3" target="0, 0, 0" up="0, 1, 0"/></transform>
-    <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/>
-      <rfilter type="box"/></film>
-  </sensor>
-  <shape type="rectangle">
-    <transform name="to_world"><scale value="10"/><rotate x="1" angle="-90"/></transform>
-    <bsdf type="mask"><float name="opacity" value="{opacity}"/>
-      <bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf></bsdf>
-  </shape>
-  <emitter type="constant"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>
-</scene>"""
-
-
-@pytest.mark.parametrize("nee", ["always", "never"])
-@pytest.mark.parametrize("hide", [False, True])
-def test_environment_through_a_mask(tmp_path, nee, hide):
-    """A plane of opacity o over a diffuse ρ under a constant environment Le: the camera sees
-    o ρ Le reflected and, through the holes, (1 − o) Le of the environment, which
-    ``hide_emitters`` hides there as it does to camera rays that miss (Mitsuba 3)."""
-    opacity, rho, le = 0.6, 0.5, 2.0
-    scene = load(MASKED_PLANE.format(hide=str(hide).lower(), opacity=opacity, rho=rho, le=le), tmp_path)
-    image, var, _ = render_with_variance(scene, 512, nee=nee, seed=2)
-    expected = opacity * rho * le + (0.0 if hide else (1 - opacity) * le)
-    z_mean = z_scores(image.mean(), var.sum() / image.size ** 2, expected)
-    assert abs(z_mean) < 5, (image.mean(), expected)
-    blocks, block_var = block_means(image, var, 4)
-    z = z_scores(blocks, block_var, expected)
-    assert np.max(np.abs(z)) < bonferroni_z(z.size), (blocks.min(), blocks.max(), expected)
-    assert np.sqrt(var.sum()) / image.size < 0.02 * expected / 5
 
 
 EMPTY = """<scene version="3.0.0">
@@ -120,8 +89,12 @@ def test_a_scene_without_shapes_renders_its_environment(tmp_path, radiance):
     assert scene.num_triangles == 0
 
 
-PLANE = """<scene version="3.0.0">
-  <integrator type="path"><integer name="max_depth" value="2"/></integrator>
+def floor_scene(integrator, bsdf, rest=""):
+    """The XML template of a 20 × 20 floor (y = 0, facing up) of ``bsdf`` seen by a camera at
+    ``{cam}`` looking at the origin (``{fov}``, ``{res}``² pixels, box filter), with the
+    ``path`` integrator's ``integrator`` parameters and the ``rest`` of the scene spliced in
+    (their own ``{…}`` fields stay to be formatted)."""
+    return ('<scene version="3.0.0">\n  <integrator type="path">' + integrator + """</integrator>
   <sensor type="perspective">
     <float name="fov" value="{fov}"/>
     <transform name="to_world"><lookat origin="{cam}" target="0, 0, 0" up="0, 1, 0"/></transform>
@@ -130,14 +103,37 @@ PLANE = """<scene version="3.0.0">
   </sensor>
   <shape type="rectangle">
     <transform name="to_world"><scale value="10"/><rotate x="1" angle="-90"/></transform>
-    <bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf>
-  </shape>
-  <shape type="rectangle">
+    """ + bsdf + "\n  </shape>\n  " + rest + "\n</scene>")
+
+
+MASKED_PLANE = floor_scene(
+    '<boolean name="hide_emitters" value="{hide}"/>',
+    """<bsdf type="mask"><float name="opacity" value="{opacity}"/>
+      <bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf></bsdf>""",
+    '<emitter type="constant"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>')
+
+
+PLANE = floor_scene(
+    '<integer name="max_depth" value="2"/>',
+    '<bsdf type="diffuse"><float name="reflectance" value="{rho}"/></bsdf>',
+    """<shape type="rectangle">
     <transform name="to_world"><scale x="{sx}" y="{hz}" z="1"/><rotate x="1" angle="90"/>
       <translate y="{h}"/></transform>
     <emitter type="area"><rgb name="radiance" value="{le}, {le}, {le}"/></emitter>
-  </shape>
-</scene>"""
+  </shape>""")
+
+
+@pytest.mark.parametrize("nee", ["always", "never"])
+@pytest.mark.parametrize("hide", [False, True])
+def test_environment_through_a_mask(tmp_path, nee, hide):
+    """A plane of opacity o over a diffuse ρ under a constant environment Le: the camera sees
+    o ρ Le reflected and, through the holes, (1 − o) Le of the environment, which
+    ``hide_emitters`` hides there as it does to camera rays that miss (Mitsuba 3)."""
+    opacity, rho, le = 0.6, 0.5, 2.0
+    scene = load(MASKED_PLANE.format(fov=40, cam="0, 1, 0.3", res=8, hide=str(hide).lower(), opacity=opacity,
+                                     rho=rho, le=le), tmp_path)
+    image, var, _ = render_with_variance(scene, 512, nee=nee, seed=2)
+    assert_constant_image(image, var, opacity * rho * le + (0.0 if hide else (1 - opacity) * le))
 
 
 def corner_form_factor(a, b, h):
