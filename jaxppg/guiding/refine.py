@@ -149,9 +149,7 @@ def _grow(samp, rho, chunk, lvl, lo, hi, st: _Rebuild) -> _Rebuild:
     parent = lo + jnp.repeat(jnp.arange(chunk, dtype=jnp.int32), 4)
     rows = lambda a: jax.lax.dynamic_slice_in_dim(a, lo, chunk)
     c_ref, c_sums, c_total = rows(st.ref), rows(st.ref_sums), rows(st.total)
-    frac = jnp.where(c_total[:, None] > 0,
-                     c_sums / jnp.where(c_total > 0, c_total, 1.0)[:, None],
-                     jnp.float32(0.25) ** lvl)
+    frac = vecmath.divide_where(c_total[:, None] > 0, c_sums, c_total[:, None], jnp.float32(0.25) ** lvl)
     want = (parent < hi) & (frac.reshape(-1) > rho)
     new = st.count + jnp.cumsum(want).astype(jnp.int32) - 1
     ok = want & (new < d_cap)

@@ -656,7 +656,7 @@ def _sample_diffuse(g, wi, u_lobe, u_dir):
     p = z * warp.INV_PI
     valid = (wi[2] > 0.0) & (z > 0.0) & (p > 0.0)
     return opaque_sample(jnp.stack([x, y, z * s]), jnp.where(valid, g.reflectance, 0.0),
-                      jnp.where(valid, p, 0.0), jnp.zeros_like(valid))
+                         jnp.where(valid, p, 0.0), jnp.zeros_like(valid))
 
 
 def _sample_general(g, wi, u_lobe, u_dir):
